@@ -21,21 +21,23 @@ from blender_sdf_recon.core import settings as S
 
 VARIANTS = [
     ("fast (the preset)", {}),
-    ("ReLU instead of x·sigmoid(50x)", {"activation": "relu"}),
+    ("ReLU instead of x·sigmoid(30x)", {"activation": "relu"}),
     ("Softplus(β=100)", {"activation": "softplus"}),
-    ("x·sigmoid(30x) (smoother)", {"activation": "ssilu30"}),
+    ("x·sigmoid(50x) (sharper)", {"activation": "ssilu50"}),
+    ("x·sigmoid(10x) (smoother)", {"activation": "ssilu10"}),
     ("no geometric init", {"geometric_init": False}),
     ("targets along the normal (DeepSDF)", {"target": "normal"}),
     ("nearest-plane targets everywhere", {"target": "nearest"}),
     ("no near samples (σ 0.05 only)", {"near_fraction": 0.0}),
     ("no space samples", {"space_samples": 0.0}),
     ("hold out 10% of points for validation", {"val_fraction": 0.1}),
-    ("float32 instead of bfloat16", {"precision": "fp32"}),
+    ("bfloat16 autocast instead of float32", {"precision": "bf16"}),
     ("constant learning rate", {"lr_schedule": "constant", "lr": 1e-3}),
-    ("400 steps", {"max_steps": 400}),
-    ("1600 steps", {"max_steps": 1600}),
-    ("batch 1024", {"batch_size": 1024}),
-    ("batch 8192", {"batch_size": 8192}),
+    ("1200 steps", {"max_steps": 1200}),
+    ("4800 steps", {"max_steps": 4800}),
+    ("batch 1024 × 1200 steps (same samples seen)", {"batch_size": 1024, "max_steps": 1200}),
+    ("batch 2048 × 800 steps (the earlier preset)", {"batch_size": 2048, "max_steps": 800}),
+    ("batch 2048 (4× the samples seen)", {"batch_size": 2048}),
     ("width 64", {"hidden_dim": 64}),
     ("width 256", {"hidden_dim": 256}),
     ("torch.compile", {"compile": True}),
@@ -52,9 +54,12 @@ def main():
     clouds = {n: core.read_points(SHARED / f"{n}.pts") for n in args.clouds}
     # warm torch and oneDNN up once so the first variant is not charged for it
     warm = S.ReconstructionSettings(method="neural", resolution=32)
-    warm.neural = S.neural_preset("fast", max_steps=20)
+    warm.neural = S.neural_preset("fast", max_steps=100)
     c0 = next(iter(clouds.values()))
-    core.reconstruct(c0.points, c0.normals, warm)
+    try:
+        core.reconstruct(c0.points, c0.normals, warm)
+    except core.NoSurfaceError:
+        pass  # 100 steps may not have formed a surface yet; the warm-up is all that matters
     rows = []
     for label, overrides in VARIANTS:
         if args.only and not any(label.startswith(o) for o in args.only):
@@ -77,7 +82,8 @@ def main():
             per.append(m)
             if name == "sphere":
                 err = np.abs(np.linalg.norm(r.mesh.vertices, axis=1) - 1.0)
-                sphere_err = f"{100 * err.max():.2f} / {100 * np.percentile(err, 99):.2f}"
+                sphere_err = (f"{100 * err.max():.2f} / {100 * np.percentile(err, 99):.2f} / "
+                              f"{m['normal_consistency']:.4f}")
             print(label, name, {k: round(v, 4) for k, v in m.items()}, flush=True)
         ok = [m for m in per if m is not None]
         if not ok:
@@ -91,7 +97,7 @@ def main():
                      100 * mean("chamfer_l1_rel"), mean("normal_consistency"), mean("f1"),
                      mean("f05"), sphere_err])
     md = table(["variant", "training s", "total s", "Chamfer-L1 %", "normal cons.", "F@1%",
-                "F@0.5%", "sphere worst / 99% radius error %"], rows)
+                "F@0.5%", "sphere: worst / 99% radius error %, normal cons."], rows)
     print(md)
     if not args.no_doc:
         update_doc("fast_ablation", "### Fast preset ablation (mean over "

@@ -51,12 +51,24 @@ def main():
                          report["refine_iterations"], sec, int((d < 0).sum()), angle, ratio,
                          lines_right, sides_only])
             print(rows[-1], flush=True)
+        # the refinement's own floor: started from the true normals themselves
+        t0 = time.perf_counter()
+        floor, rounds = N.refine_with_poisson(p, truth)
+        sec = time.perf_counter() - t0
+        d = np.einsum("ij,ij->i", floor, truth)
+        angle = np.degrees(np.arccos(np.clip(np.abs(d), 0.0, 1.0))).mean()
+        rows.append([name, "up to 12, from the true normals", rounds, sec, int((d < 0).sum()),
+                     angle, chamfer(p, floor, gt) / base, "", ""])
+        print(rows[-1], flush=True)
     md = ("### Estimated normals → Poisson (grid 128), against the files' true normals\n\n"
           "'Chamfer ratio' is Chamfer-L1 with the estimated normals over Chamfer-L1 with the "
           "true ones (1.00 = as good). The two oracle columns isolate the causes: *estimated "
           "lines, true sides* keeps the estimated directions but orients every one correctly "
           "(what is left is direction error); *true lines, estimated sides* keeps the true "
-          "directions with the estimate's orientation (what is left is orientation error).\n\n"
+          "directions with the estimate's orientation (what is left is orientation error). "
+          "The row *from the true normals* runs the refinement on the files' own normals: "
+          "what it loses even from a perfect start (its smoothing), a floor for any estimate "
+          "it finishes.\n\n"
           + table(["cloud", "refinement", "rounds run", "estimate s", "wrong side",
                    "mean angle °", "Chamfer ratio", "estimated lines, true sides",
                    "true lines, estimated sides"], rows))

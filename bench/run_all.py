@@ -61,6 +61,8 @@ def neural_run(cloud_path: Path, preset: str, out_dir: Path, epochs: int | None 
         row = json.loads(record.read_text())
         if row.get("epochs") == epochs:
             print(f"(resumed {stem} from {record.name})", flush=True)
+            when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(record.stat().st_mtime))
+            row["resumed"] = when
             return row
     row = _neural_run(cloud_path, preset, mesh_path, model_path, epochs)
     row["epochs"] = epochs
@@ -110,6 +112,11 @@ def section_presets(out_dir: Path, epochs: int, results: dict) -> str:
                             100 * run["hausdorff_rel"]])
     md = "#### Time, phase by phase (reference / fast)\n\n" + table(
         ["cloud", "phase", "reference", "fast", "reference / fast"], rows)
+    resumed = [f"{name} {preset} ({runs[preset]['resumed']})" for name, runs in results.items()
+               for preset in ("reference", "fast") if runs[preset].get("resumed")]
+    if resumed:
+        md += ("\n\nReused from an earlier invocation on this machine (`--resume`, finished at "
+               "the time given): " + ", ".join(resumed) + ".")
     md += "\n\n#### Quality against the ground truth (100k samples per surface)\n\n" + table(
         ["cloud", "preset", "Chamfer-L1 %", "normal consistency", "F@1%", "F@0.5%",
          "Hausdorff %"], quality)
@@ -133,7 +140,7 @@ def section_dense(results: dict) -> str:
 
 
 def section_generalisation(out_dir: Path, epochs: int) -> str:
-    rows = []
+    rows, resumed = [], []
     for name in GENERATED:
         pts, normals = shapes.sample(name, 500, seed=31)
         path = out_dir / f"{name}-500.pts"
@@ -141,12 +148,18 @@ def section_generalisation(out_dir: Path, epochs: int) -> str:
         truth = shapes.reference_mesh(name, resolution=256)
         for preset in ("reference", "fast"):
             run = neural_run(path, preset, out_dir, epochs)
+            if run.get("resumed"):
+                resumed.append(f"{name} {preset} ({run['resumed']})")
             m = score(core.read_mesh(run["mesh"]), truth)
             print(name, preset, run["wall"], m, flush=True)
             rows.append([f"{name} (500 points)", preset, run["wall"], 100 * m["chamfer_l1_rel"],
                          m["normal_consistency"], m["f1"], m["f05"], 100 * m["hausdorff_rel"]])
-    return table(["cloud", "preset", "whole process s", "Chamfer-L1 %", "normal cons.", "F@1%",
-                  "F@0.5%", "Hausdorff %"], rows)
+    md = table(["cloud", "preset", "whole process s", "Chamfer-L1 %", "normal cons.", "F@1%",
+                "F@0.5%", "Hausdorff %"], rows)
+    if resumed:
+        md += ("\n\nReused from an earlier invocation on this machine (`--resume`): "
+               + ", ".join(resumed) + ".")
+    return md
 
 
 def best_of(n, fn):

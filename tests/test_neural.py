@@ -12,6 +12,7 @@ from conftest import ROOT
 torch = pytest.importorskip("torch")
 
 from blender_sdf_recon import core  # noqa: E402
+from blender_sdf_recon.core import metrics as M  # noqa: E402
 from blender_sdf_recon.core import neural, shapes  # noqa: E402
 from blender_sdf_recon.core import settings as S  # noqa: E402
 from blender_sdf_recon.core.errors import ModelFileError, SDFReconError  # noqa: E402
@@ -270,16 +271,17 @@ def test_fast_is_the_default_everywhere():
 
 @pytest.mark.slow
 def test_fast_reconstructs_the_sphere_within_one_percent(shared_data):
-    """152 points: the mean radius error is ~0.25%, 99% of the vertices lie within 1% and the
-    few worst within 2% (see the closing note of issue 5: the last ones are network bumps)."""
+    """152 points: every vertex within 1% of the radius (measured: worst ~0.5%, mean ~0.1% over
+    seeds 0-2, bench/fast_ablation.py), and as smooth as the exact sphere."""
     cloud = core.read_points(shared_data("sphere.pts"))
     r = core.reconstruct(cloud.points, cloud.normals,
                          core.ReconstructionSettings(method="neural", resolution=128))
     err = np.abs(np.linalg.norm(r.mesh.vertices, axis=1) - 1.0)
-    assert err.mean() < 0.005
-    assert np.percentile(err, 99) < 0.01
-    assert err.max() < 0.02
+    assert err.max() < 0.01
+    assert err.mean() < 0.003
     assert r.mesh.is_closed()
+    nc = M.evaluate(r.mesh, M.Sphere(radius=1.0), samples=20_000, emd_samples=0)
+    assert nc["normal_consistency"] > 0.9995
 
 
 @pytest.mark.slow

@@ -341,7 +341,7 @@ class Trained:
         def f(q: np.ndarray):
             x = ((q - center) / scale).astype(np.float32)
             out = np.empty(len(x), dtype=np.float32)
-            with torch.no_grad():
+            with torch.inference_mode():
                 for start in range(0, len(x), batch):
                     if progress is not None:
                         progress.check()  # a big decoder takes seconds per chunk

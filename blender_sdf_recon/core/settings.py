@@ -102,7 +102,7 @@ class NeuralSettings:
                            label="Skip After Layer", advanced=True)
     weight_norm: bool = spec(False, "Weight normalisation on the hidden layers", advanced=True,
                              label="Weight Norm")
-    activation: str = spec("ssilu50", "Activation after each hidden layer", choices=ACTIVATIONS,
+    activation: str = spec("ssilu30", "Activation after each hidden layer", choices=ACTIVATIONS,
                            advanced=True, label="Activation")
     dropout: float = spec(0.0, "Dropout probability after each hidden layer", min=0.0, max=0.9,
                           advanced=True, label="Dropout")
@@ -139,11 +139,11 @@ class NeuralSettings:
                      advanced=True, label="Learning Rate")
     weight_decay: float = spec(0.0, "AdamW weight decay", min=0.0, max=1.0, advanced=True,
                                label="Weight Decay")
-    batch_size: int = spec(2048, "Samples per optimisation step", min=1, max=1 << 22,
+    batch_size: int = spec(512, "Samples per optimisation step", min=1, max=1 << 22,
                            advanced=True, label="Batch Size")
     epochs: int = spec(1000, "Passes over the training samples", min=1, max=100000,
                        advanced=True, label="Epochs")
-    max_steps: int = spec(800, "Stop after this many optimisation steps (0: no limit)", min=0,
+    max_steps: int = spec(2400, "Stop after this many optimisation steps (0: no limit)", min=0,
                           max=10**8, advanced=True, label="Max Steps")
     lr_schedule: str = spec("onecycle", "Learning-rate schedule", choices=SCHEDULES,
                             advanced=True, label="Schedule")
@@ -162,7 +162,7 @@ class NeuralSettings:
     compile: bool = spec(False, "torch.compile the network before training (pays only for long "
                          "runs: compiling takes tens of seconds)", advanced=True,
                          label="Compile")
-    precision: str = spec("auto", "Arithmetic precision", choices=PRECISIONS, advanced=True,
+    precision: str = spec("fp32", "Arithmetic precision", choices=PRECISIONS, advanced=True,
                           label="Precision")
     device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
                        label="Device")
@@ -192,11 +192,14 @@ _PRESET_DEFAULTS = {f.name: f.default for f in fields(NeuralSettings) if f.name 
 NEURAL_PRESETS: dict[str, dict] = {
     # the default, i.e. the NeuralSettings field defaults; every choice is measured in
     # bench/fast_ablation.py (docs/benchmarks.md): a 4x128 MLP with a smooth ReLU
-    # (x sigmoid(50x): smooth surfaces, yet geometric initialisation still starts it as a sphere
-    # SDF), no weight norm or dropout, half the samples close to the surface, nearest-plane
+    # (x sigmoid(30x): smooth between sparse points, the sphere within 1% where the sharper
+    # x sigmoid(50x) leaves 1.4% bumps, yet geometric initialisation still starts it as a
+    # sphere SDF), no weight norm or dropout, half the samples close to the surface, nearest-plane
     # targets away from it (right near thin parts), 10% space samples that fix the sign far from
-    # the points, every point used for training, random batches of 2048, a one-cycle schedule
-    # over 800 steps, bfloat16 autocast where the CPU/GPU has it
+    # the points, every point used for training, random batches of 512, a one-cycle schedule
+    # over 2400 steps (more, smaller steps beat fewer big ones at the same cost), in float32
+    # (bfloat16 autocast trains faster, but its rounding leaves ripples: sphere normal
+    # consistency 0.996 against 0.9995 in float32)
     "fast": _PRESET_DEFAULTS,
     # the source documents' DeepSDF recipe, unchanged
     "reference": {
