@@ -1,6 +1,7 @@
 """Every benchmark in one run on one machine; writes its tables into docs/benchmarks.md.
 
     .venv/bin/python bench/run_all.py [--skip-generalisation] [--epochs 100] [--no-doc] [--resume]
+                                      [--only SECTION ...]
 
 1. Neural `reference` and `fast` side by side on bunny-500, bunny-1000 and sphere (grid 128):
    each run is a whole `python -m blender_sdf_recon reconstruct` process; the table gives its
@@ -50,6 +51,8 @@ def cli(*args) -> tuple[dict, float]:
     return json.loads(proc.stdout.strip().splitlines()[-1]), wall
 
 
+#: the doc sections run_all writes, in order (``--only`` picks some)
+SECTIONS = ["fast_vs_reference", "neural_reference", "generalisation", "speed", "poisson"]
 RESUME = False  # --resume: reuse runs finished by an interrupted invocation (same machine)
 
 
@@ -250,7 +253,11 @@ def main():
     parser.add_argument("--no-doc", action="store_true")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the neural runs an interrupted invocation finished")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS,
+                        help="rerun just these sections; the others keep their tables (speed "
+                             "alone re-meshes the bunny-1000 fast decoder of the last run)")
     args = parser.parse_args()
+    want = set(args.only or SECTIONS)
     global RESUME
     RESUME = args.resume
     print(machine(), flush=True)
@@ -258,24 +265,32 @@ def main():
     out_dir.mkdir(exist_ok=True)
     results: dict = {}
     sections = {}
-    sections["fast_vs_reference"] = (
+    if not want & {"fast_vs_reference", "neural_reference"}:
+        results = json.loads((out_dir / "run_all.json").read_text())
+    else:
+        sections["fast_vs_reference"] = (
         "### Neural: `reference` vs `fast` (grid 128, seed 0)\n\nEach run is a whole `python "
         "-m blender_sdf_recon reconstruct` process; 'total' is the reconstruction inside it "
-        "(sampling + training + grid + meshing), 'whole process' adds interpreter start, "
-        "imports (torch) and file I/O.\n\n" + section_presets(out_dir, args.epochs, results))
-    sections["neural_reference"] = (
-        f"### Neural decoder, Reference recipe ({args.epochs} epochs, grid 128)\n\nThe dense "
-        "column evaluates every lattice point of the same grid with the same decoder (as the "
-        "source code does), by re-meshing the saved decoder; the default extraction is "
-        "adaptive.\n\n" + section_dense(results))
-    if not args.skip_generalisation:
+            "(sampling + training + grid + meshing), 'whole process' adds interpreter start, "
+            "imports (torch) and file I/O.\n\n" + section_presets(out_dir, args.epochs, results))
+        (out_dir / "run_all.json").write_text(json.dumps(results, indent=1, default=str))
+    if "neural_reference" in want:
+        sections["neural_reference"] = (
+            f"### Neural decoder, Reference recipe ({args.epochs} epochs, grid 128)\n\nThe "
+            "dense column evaluates every lattice point of the same grid with the same decoder "
+            "(as the source code does), by re-meshing the saved decoder; the default "
+            "extraction is adaptive.\n\n" + section_dense(results))
+    if "fast_vs_reference" not in want:
+        sections.pop("fast_vs_reference", None)
+    if "generalisation" in want and not args.skip_generalisation:
         sections["generalisation"] = (
             "### Clouds the fast preset was not developed on\n\nGenerated with "
             "`blender_sdf_recon.core.shapes` (seed 31), scored against a 256³ mesh of the "
             "exact SDF.\n\n" + section_generalisation(out_dir, args.epochs))
-    sections["speed"] = "### Speed targets\n\n" + section_speed(results)
-    sections["poisson"] = "### Poisson and tangent plane (grid 128)\n\n" + section_poisson()
-    (out_dir / "run_all.json").write_text(json.dumps(results, indent=1, default=str))
+    if "speed" in want:
+        sections["speed"] = "### Speed targets\n\n" + section_speed(results)
+    if "poisson" in want:
+        sections["poisson"] = "### Poisson and tangent plane (grid 128)\n\n" + section_poisson()
     for name, md in sections.items():
         print(md, flush=True)
         if not args.no_doc:

@@ -138,7 +138,7 @@ def test_a_decoder_that_cannot_be_saved_keeps_the_result_and_warns(bpy_clean, tm
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("x")
     settings = S.ReconstructionSettings(method="neural", resolution=24)
-    settings.neural = S.neural_preset("fast", max_steps=150)  # 30 steps: no surface yet
+    settings.neural = S.neural_preset("fast", max_steps=30)
     settings.neural.save_model = str(blocker / "ball.pt")
     task = background.reconstruction(obj, settings)
     from blender_sdf_recon.core.progress import Progress

@@ -309,3 +309,18 @@ def test_fast_same_seed_same_mesh(shared_data):
     a = core.reconstruct(cloud.points, cloud.normals, s).mesh
     b = core.reconstruct(cloud.points, cloud.normals, s).mesh
     np.testing.assert_array_equal(a.vertices, b.vertices)
+
+
+@pytest.mark.parametrize("activation", ["relu", "ssilu10", "ssilu30", "ssilu50", "softplus"])
+def test_geometric_init_starts_as_the_sphere_through_the_radius(activation):
+    """SAL's initialisation assumes ReLU; for smooth activations the output bias is corrected so
+    the initial zero level set still passes through the requested radius (inside negative)."""
+    torch.manual_seed(1)
+    model = neural.build_decoder(S.neural_preset("fast", activation=activation), 0.6)
+    d = torch.randn(2000, 3)
+    d = d / d.norm(dim=1, keepdim=True)
+    with torch.no_grad():
+        on = model(0.6 * d).squeeze(-1)
+        inside, outside = model(0.2 * d).squeeze(-1), model(1.2 * d).squeeze(-1)
+    assert abs(float(on.mean())) < 0.02
+    assert float(inside.max()) < 0 < float(outside.min())

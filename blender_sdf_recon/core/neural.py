@@ -92,7 +92,27 @@ def build_decoder(ns: NeuralSettings, init_radius: float = 0.5):
                     h = self.drop(self.acts[i](h))
             return torch.tanh(h) if self.tanh else h
 
-    return Decoder()
+    model = Decoder()
+    if ns.geometric_init:
+        _through_radius(torch, model, init_radius)
+    return model
+
+
+def _through_radius(torch, model, radius: float):
+    """Shift the output bias so the initial zero level set passes through ``radius``. SAL's
+    initialisation is exact for ReLU only: a smooth ReLU adds an offset (with x*sigmoid(30x) the
+    initial sphere had radius ~0.9 instead of 0.5, and runs of a few dozen steps then found no
+    surface at all)."""
+    gen = torch.Generator().manual_seed(0)
+    d = torch.randn(4096, 3, generator=gen)
+    d = d / d.norm(dim=1, keepdim=True) * radius
+    was_training, had_tanh = model.training, model.tanh
+    model.eval()
+    model.tanh = False  # the offset lives before the tanh
+    with torch.no_grad():
+        model.layers[-1].bias -= model(d).mean()
+    model.tanh = had_tanh
+    model.train(was_training)
 
 
 def _activation(nn, name: str):
@@ -330,7 +350,7 @@ class Trained:
         #: the grid padding the decoder was extracted with (re-meshing defaults to it)
         self.padding = 0.1
 
-    def field(self, batch: int = 1 << 16, progress: Progress | None = None):
+    def field(self, batch: int = 1 << 12, progress: Progress | None = None):
         """An extraction field: world points -> SDF in world units (float32)."""
         torch = _torch()
         model, center, scale = self.model, self.center, self.scale
