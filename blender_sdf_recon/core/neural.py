@@ -124,7 +124,7 @@ def _activation(nn, name: str):
         return nn.Softplus(beta=100)
     if name == "silu":
         return nn.SiLU()
-    if name.startswith("ssilu"):  # x * sigmoid(beta x), a smooth ReLU (the fast preset: 50)
+    if name.startswith("ssilu"):  # x * sigmoid(beta x), a smooth ReLU (the fast preset: 30)
         beta = float(name[5:] or 10)
 
         class ScaledSiLU(nn.Module):

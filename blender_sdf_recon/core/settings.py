@@ -192,9 +192,9 @@ _PRESET_DEFAULTS = {f.name: f.default for f in fields(NeuralSettings) if f.name 
 NEURAL_PRESETS: dict[str, dict] = {
     # the default, i.e. the NeuralSettings field defaults; every choice is measured in
     # bench/fast_ablation.py (docs/benchmarks.md): a 4x128 MLP with a smooth ReLU
-    # (x sigmoid(30x): smooth between sparse points, the sphere within 1% where the sharper
-    # x sigmoid(50x) leaves 1.4% bumps, yet geometric initialisation still starts it as a
-    # sphere SDF), no weight norm or dropout, half the samples close to the surface, nearest-plane
+    # (x sigmoid(30x): smooth between sparse points, the sphere within 0.5% where the sharper
+    # x sigmoid(50x) reaches 0.84%, and geometric initialisation still starts it as a sphere
+    # SDF), no weight norm or dropout, half the samples close to the surface, nearest-plane
     # targets away from it (right near thin parts), 10% space samples that fix the sign far from
     # the points, every point used for training, random batches of 512, a one-cycle schedule
     # over 2400 steps (more, smaller steps beat fewer big ones at the same cost), in float32
