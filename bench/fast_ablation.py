@@ -54,12 +54,9 @@ def main():
     clouds = {n: core.read_points(SHARED / f"{n}.pts") for n in args.clouds}
     # warm torch and oneDNN up once so the first variant is not charged for it
     warm = S.ReconstructionSettings(method="neural", resolution=32)
-    warm.neural = S.neural_preset("fast", max_steps=100)
+    warm.neural = S.neural_preset("fast", max_steps=20)
     c0 = next(iter(clouds.values()))
-    try:
-        core.reconstruct(c0.points, c0.normals, warm)
-    except core.NoSurfaceError:
-        pass  # 100 steps may not have formed a surface yet; the warm-up is all that matters
+    core.reconstruct(c0.points, c0.normals, warm)
     rows = []
     for label, overrides in VARIANTS:
         if args.only and not any(label.startswith(o) for o in args.only):

@@ -123,6 +123,15 @@ def section_presets(out_dir: Path, epochs: int, results: dict) -> str:
     md += "\n\n#### Quality against the ground truth (100k samples per surface)\n\n" + table(
         ["cloud", "preset", "Chamfer-L1 %", "normal consistency", "F@1%", "F@0.5%",
          "Hausdorff %"], quality)
+    if "sphere" in results:  # the sphere's own target: every vertex within 1% of the radius
+        parts = []
+        for preset in ("reference", "fast"):
+            run = results["sphere"][preset]
+            err = np.abs(np.linalg.norm(core.read_mesh(run["mesh"]).vertices, axis=1) - 1.0)
+            parts.append(f"{preset} worst {100 * err.max():.2f} % / mean "
+                         f"{100 * err.mean():.2f} %, normal consistency "
+                         f"{run['normal_consistency']:.5f}")
+        md += "\n\nSphere, radius error of the mesh vertices: " + "; ".join(parts) + "."
     return md
 
 

@@ -271,8 +271,8 @@ def test_fast_is_the_default_everywhere():
 
 @pytest.mark.slow
 def test_fast_reconstructs_the_sphere_within_one_percent(shared_data):
-    """152 points: every vertex within 1% of the radius (measured: worst ~0.5%, mean ~0.1% over
-    seeds 0-2, bench/fast_ablation.py), and as smooth as the exact sphere."""
+    """152 points: every vertex within 1% of the radius (bench/run_all.py prints the worst and
+    mean radius error), and as smooth as the exact sphere."""
     cloud = core.read_points(shared_data("sphere.pts"))
     r = core.reconstruct(cloud.points, cloud.normals,
                          core.ReconstructionSettings(method="neural", resolution=128))

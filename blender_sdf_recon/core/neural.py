@@ -351,7 +351,9 @@ class Trained:
         self.padding = 0.1
 
     def field(self, batch: int = 1 << 12, progress: Progress | None = None):
-        """An extraction field: world points -> SDF in world units (float32)."""
+        """An extraction field: world points -> SDF in world units (float32). Points go
+        through the network ``batch`` at a time: chunks whose activations fit the CPU cache
+        (4096 x 128 floats) evaluate float32 several times faster than big ones."""
         torch = _torch()
         model, center, scale = self.model, self.center, self.scale
         device = self.device or next(model.parameters()).device

@@ -291,11 +291,6 @@ def _parse_ply_header(p: Path, fh):
     return fmt, elements
 
 
-def _count_lines(p: Path, end: int) -> int:
-    with open(p, "rb") as fh:
-        return fh.read(end).count(b"\n")
-
-
 class _PlyData(dict):
     """{element name: {property: array}} plus where the data sits in the file."""
 
@@ -308,7 +303,9 @@ def _read_ply(p: Path):
     """Return {element name: {property: array}}; face lists as an (F, k) array or list."""
     with open(p, "rb") as fh:
         fmt, elements = _parse_ply_header(p, fh)
-        header_lines = fh.tell() and _count_lines(p, fh.tell())
+        body_start = fh.tell()
+        fh.seek(0)
+        header_lines = fh.read(body_start).count(b"\n")
         body = fh.read()
     out = _PlyData()
     out.format, out.header_lines = fmt, header_lines

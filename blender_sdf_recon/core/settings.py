@@ -198,8 +198,8 @@ NEURAL_PRESETS: dict[str, dict] = {
     # targets away from it (right near thin parts), 10% space samples that fix the sign far from
     # the points, every point used for training, random batches of 512, a one-cycle schedule
     # over 2400 steps (more, smaller steps beat fewer big ones at the same cost), in float32
-    # (bfloat16 autocast trains faster, but its rounding leaves ripples: sphere normal
-    # consistency 0.996 against 0.9995 in float32)
+    # (bfloat16 autocast is no faster at batch 512 on this CPU and its rounding leaves ripples:
+    # sphere normal consistency 0.997 against 0.9999 in float32)
     "fast": _PRESET_DEFAULTS,
     # the source documents' DeepSDF recipe, unchanged
     "reference": {
