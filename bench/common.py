@@ -90,3 +90,37 @@ class Timer:
 
     def __exit__(self, *exc):
         self.seconds = time.perf_counter() - self.t0
+
+
+OPEN3D_PYTHON = ROOT / ".venv-open3d" / "bin" / "python"
+
+
+def open3d_available() -> bool:
+    """Whether bench/setup_open3d.sh has built the Open3D side environment."""
+    return OPEN3D_PYTHON.exists()
+
+
+def open3d_poisson(points, normals=None, depth: int = 8, k: int = 8) -> dict:
+    """Open3D's screened Poisson on ``points`` (with ``normals``, or normals Open3D estimates
+    and orients itself), run by bench/open3d_worker.py in .venv-open3d. Returns the mesh
+    (a core.Mesh), the normals used, the solve's seconds and the estimate's seconds."""
+    import subprocess
+    import tempfile
+
+    import numpy as np
+
+    from blender_sdf_recon import core
+
+    with tempfile.TemporaryDirectory(prefix="sdf_open3d_") as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        arrays = {"points": np.asarray(points), "depth": depth, "k": k}
+        if normals is not None:
+            arrays["normals"] = np.asarray(normals)
+        np.savez(src, **arrays)
+        subprocess.run([str(OPEN3D_PYTHON), str(ROOT / "bench" / "open3d_worker.py"), str(src),
+                        str(dst)], check=True, stdout=subprocess.DEVNULL)
+        out = np.load(dst)
+        return {"mesh": core.Mesh(out["vertices"], out["triangles"]),
+                "normals": out["normals"], "seconds": float(out["seconds"]),
+                "estimate_seconds": float(out["estimate_seconds"]),
+                "version": str(out["version"])}

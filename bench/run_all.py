@@ -29,7 +29,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import ROOT, SHARED, Timer, isolate_blender_profile, machine, table, update_doc
+from common import (
+    ROOT,
+    SHARED,
+    Timer,
+    isolate_blender_profile,
+    machine,
+    open3d_available,
+    open3d_poisson,
+    table,
+    update_doc,
+)
 from neural_reference import reference_surface, score
 
 from blender_sdf_recon import core
@@ -219,10 +229,6 @@ def section_speed(results: dict) -> str:
 
 def section_poisson() -> str:
     rows = []
-    try:
-        import open3d as o3d  # only if installed in the bench environment
-    except ImportError:
-        o3d = None
     for name in CLOUDS:
         cloud = core.read_points(SHARED / f"{name}.pts")
         settings = core.ReconstructionSettings(method="poisson", resolution=128)
@@ -236,21 +242,15 @@ def section_poisson() -> str:
         mt = score(tr.mesh, reference_surface(name))
         rows.append([name, "tangent plane (128)", t_sec, 100 * mt["chamfer_l1_rel"],
                      mt["normal_consistency"], mt["f1"], mt["f05"]])
-        if o3d is not None:
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-            pcd.normals = o3d.utility.Vector3dVector(cloud.normals)
-            t0 = time.perf_counter()
-            mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=8)
-            sec_o = time.perf_counter() - t0
-            om = core.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-            mo = score(om, reference_surface(name))
-            rows.append([name, "Open3D screened Poisson (depth 8)", sec_o,
-                         100 * mo["chamfer_l1_rel"], mo["normal_consistency"], mo["f1"],
-                         mo["f05"]])
-    note = "" if o3d is not None else (
-        "\nOpen3D is not installed in this bench environment, so its rows are missing; the "
-        "issue quotes Open3D's screened Poisson (depth 8) on bunny-1000 at Chamfer-L1 0.23 %, "
-        "normal consistency 0.956, F@0.5% 0.91 in under 0.5 s.\n")
+        if open3d_available():  # bench/setup_open3d.sh; never a dependency of the add-on
+            runs = [open3d_poisson(cloud.points, cloud.normals) for _ in range(3)]
+            mo = score(runs[0]["mesh"], reference_surface(name))
+            rows.append([name, f"Open3D {runs[0]['version']} screened Poisson (depth 8)",
+                         min(run["seconds"] for run in runs), 100 * mo["chamfer_l1_rel"],
+                         mo["normal_consistency"], mo["f1"], mo["f05"]])
+    note = "" if open3d_available() else (
+        "\nOpen3D's rows need its side environment (`bench/setup_open3d.sh`), which was not "
+        "built for this run.\n")
     return table(["cloud", "method", "seconds (best of 3)", "Chamfer-L1 %", "normal cons.",
                   "F@1%", "F@0.5%"], rows) + "\n" + note
 

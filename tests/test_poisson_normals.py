@@ -89,12 +89,42 @@ def test_torch_fft_path_matches_numpy():
     assert np.abs(a - b).max() < 1e-4 * np.abs(a).max()
 
 
-def test_estimated_normals_on_a_sphere_within_five_degrees():
-    p, truth = shapes.sample("sphere", 2000, seed=6)
-    est, report = N.estimate_oriented(p, 8)
+@pytest.mark.parametrize("hermite, count", [(False, 2000), (True, 1000)])
+def test_estimated_normals_on_a_sphere_within_five_degrees(hermite, count):
+    p, truth = shapes.sample("sphere", count, seed=6)
+    est, report = N.estimate_oriented(p, 8, hermite_refine=hermite)
     cos = np.clip(np.einsum("ij,ij->i", est, truth), -1, 1)
-    assert np.degrees(np.arccos(cos)).max() < 5.0
-    assert report["mode"] == "estimate"
+    assert np.degrees(np.arccos(cos)).max() < (0.1 if hermite else 5.0)
+    assert report["mode"] == "estimate" and report["hermite"] is hermite
+
+
+def test_hermite_refinement_finds_the_smoothest_surface_through_the_points():
+    """From normals 20 degrees off on average, the smoothest Hermite surface through points on
+    a sphere is the sphere: its normals come back radial."""
+    p, truth = shapes.sample("sphere", 300, seed=3)
+    rng = np.random.default_rng(4)
+    noisy = truth + 0.3 * rng.normal(size=truth.shape)
+    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
+    assert np.degrees(np.arccos(np.einsum("ij,ij->i", noisy, truth))).mean() > 15
+    out = N.refine_with_hermite(p, noisy)
+    assert np.allclose(np.linalg.norm(out, axis=1), 1.0)
+    assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", out, truth), -1, 1))).max() < 0.1
+
+
+def test_hermite_refinement_only_for_sparse_clouds(monkeypatch):
+    p, _ = shapes.sample("torus", 400, seed=3)
+    monkeypatch.setattr(N, "HERMITE_MAX_POINTS", 399)
+    assert N.estimate_oriented(p, 8)[1]["hermite"] is False
+    monkeypatch.setattr(N, "HERMITE_MAX_POINTS", 400)
+    assert N.estimate_oriented(p, 8)[1]["hermite"] is True
+
+
+def test_refinement_grid_follows_the_density():
+    assert N.refine_resolution(1000) == 128
+    assert N.refine_resolution(500) == 96
+    assert N.refine_resolution(4000) == 256
+    assert N.refine_resolution(10) == 64 and N.refine_resolution(10**7) == 256
+    assert all(N.refine_resolution(n) % 16 == 0 for n in range(1, 5000, 37))
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus", "rounded_box", "thin_figure"])
@@ -112,13 +142,14 @@ def test_repair_restores_a_random_tenth_of_flipped_normals(shape):
     assert report["inconsistent_after"] < 0.01
 
 
-@pytest.mark.parametrize("name, bound", [("bunny-1000.pts", 1.55), ("bunny-500.pts", 1.8)])
+@pytest.mark.parametrize("name, bound", [("bunny-1000.pts", 1.35), ("bunny-500.pts", 1.5)])
 def test_bunny_without_normals_estimate_then_poisson(shared_data, name, bound):
-    """The issue asks for 10%. PCA + propagation + Poisson refinement reaches 1.45x the
-    true-normal Chamfer on bunny-1000 with every point on the right side (the rest is the ~8°
-    direction error of normals from 1,000 points) and 1.68x on bunny-500 (10 points still on
-    the wrong side near the ears): bench/normals_bench.py splits the gap; this bounds what we
-    have, the closing note says what is missing."""
+    """The issue asks for 10%. PCA + propagation + Poisson refinement + the Hermite
+    refinement reach 1.25x the true-normal Chamfer on bunny-1000 and 1.38x on bunny-500;
+    Open3D's own estimate-and-orient reaches 1.60x / 2.17x with its screened Poisson
+    (bench/normals_bench.py). The files' normals are the ground-truth mesh's vertex normals,
+    detail finer than the points' spacing; this bounds what we have, the closing note says
+    what is missing."""
     cloud = core.read_points(shared_data(name))
     gt = core.read_mesh(shared_data("bunny_gt.ply"))
     true = M.evaluate(poisson_mesh(cloud.points, cloud.normals).mesh, gt, samples=30_000,
@@ -233,10 +264,12 @@ def test_cli_refuses_three_columns_without_the_flag_and_estimates_with_it(tmp_pa
     assert np.abs(radius - 1).max() < 0.03
 
 
-@pytest.mark.parametrize("stage", ["orienting", "Poisson refinement 1 of 12"])
+@pytest.mark.parametrize("stage", ["orienting", "Poisson refinement 1 of 12",
+                                   "smoothest surface through 1500 points"])
 def test_normal_estimation_honours_a_cancel_inside_its_long_loops(stage):
-    """A cancel asked for during the per-point orientation loop, or between Poisson refinement
-    rounds, stops the estimation there (the UI's Cancel/ESC relies on it)."""
+    """A cancel asked for during the per-point orientation loop, between Poisson refinement
+    rounds, or between the Hermite refinement's iterations stops the estimation there (the
+    UI's Cancel/ESC relies on it)."""
     import traceback
 
     from blender_sdf_recon.core.errors import Cancelled
@@ -256,8 +289,10 @@ def test_normal_estimation_honours_a_cancel_inside_its_long_loops(stage):
                 self.cancel()
             super().check()
 
-    points, _ = shapes.sample("torus", 3000, seed=5)
+    points, _ = shapes.sample("torus", 1500, seed=5)
     with pytest.raises(Cancelled) as info:
         N.estimate_oriented(points, progress=CancelAt())
     where = [frame.name for frame in traceback.extract_tb(info.tb)]
-    assert ("refine_with_poisson" if stage.startswith("Poisson") else "_propagate") in where
+    inside = {"orienting": "_propagate", "Poisson": "refine_with_poisson",
+              "smoothest": "refine_with_hermite"}[stage.split()[0]]
+    assert inside in where

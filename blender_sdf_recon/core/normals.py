@@ -15,7 +15,10 @@ same graph (each point takes the side its same-sheet neighbours agree on, until 
 changes), so a minority of flipped normals is corrected whatever the shape's edges.
 
 Estimated normals are then refined by rounds of Poisson reconstruction (iPSR, up to 12, until
-they settle): each point takes the normal of the reconstructed surface where it is closest.
+they settle, on a grid that follows the cloud's density): each point takes the normal of the
+reconstructed surface where it is closest. Sparse clouds (up to 2,000 points) then take the
+normals of the smoothest Hermite RBF surface through the points (VIPSS's energy), which uses
+the whole cloud at once where PCA and Poisson see a neighbourhood.
 """
 
 from __future__ import annotations
@@ -184,16 +187,28 @@ def _outward(points, normals, k, idx=None):
     return out, n_comp
 
 
+def refine_resolution(n_points: int) -> int:
+    """Grid of the Poisson refinement rounds for a cloud of ``n_points``: 128 cells at 1,000
+    points, scaled with the point spacing (1/sqrt(n) on a surface), in steps of 16 between
+    64 and 256. A fixed 128 smoothed denser clouds below the detail their points resolve:
+    on 2,000-8,000 points sampled from the ground-truth bunny the refined normals scored
+    1.76-2.04x the true-normal Chamfer at 128 and 1.31-1.43x at this resolution (bunny-500:
+    1.68x at 128, 1.57x at 96; bench/normals_bench.py has the table)."""
+    res = 128.0 * np.sqrt(max(int(n_points), 1) / 1000.0)
+    return int(np.clip(16 * round(res / 16), 64, 256))
+
+
 def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int = 12,
-                        resolution: int = 128, sigma: float = 2.0, progress=None,
+                        resolution: int | None = None, sigma: float = 2.0, progress=None,
                         settle_deg: float = 0.75) -> tuple[np.ndarray, int]:
     """Iterative Poisson refinement (the idea of iPSR, Hou et al. 2022): reconstruct with the
     current normals, give every point the normal of the surface where it is closest, repeat.
     The reconstruction integrates all points, so local PCA noise and stray flips average out.
 
-    Returns (normals, rounds run): at most ``iterations`` rounds, fewer once a round turns the
+    ``resolution`` None follows the cloud's density (:func:`refine_resolution`). Returns
+    (normals, rounds run): at most ``iterations`` rounds, fewer once a round turns the
     normals by less than ``settle_deg`` degrees on average. Measured on the bunnies
-    (bench/normals_bench.py): bunny-1000 settles after ~8 rounds with no point wrongly
+    (bench/normals_bench.py): bunny-1000 settles after ~9 rounds with no point wrongly
     oriented; the sparser bunny-500 keeps improving slowly and uses all 12."""
     from .extract import extract_surface
     from .grid import make_grid
@@ -201,6 +216,8 @@ def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int
     from .poisson import prepare_field
     from .settings import ReconstructionSettings
 
+    if resolution is None:
+        resolution = refine_resolution(len(points))
     settings = ReconstructionSettings(method="poisson", resolution=resolution)
     settings.poisson.sigma = sigma
     grid = make_grid(points, resolution, settings.padding)
@@ -221,10 +238,89 @@ def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int
     return current, rounds
 
 
-def estimate_oriented(points: np.ndarray, k: int = 8, progress=None, refine: int = 12):
+#: clouds up to this size get the Hermite refinement; it factorises a dense (4n+4)^2 matrix
+#: (n = 2,000: 1.3 GB at its peak, 13-30 s on 2 cores), and denser clouds need it less (PCA
+#: and the Poisson refinement resolve them better)
+HERMITE_MAX_POINTS = 2000
+#: how far the Hermite surface may pass from the points, in the units of the cloud scaled to
+#: [-1, 1] (relaxed interpolation: measured better than exact on the bunnies)
+HERMITE_SMOOTHING = 1e-4
+
+
+def _hermite_system(x: np.ndarray, smoothing: float) -> np.ndarray:
+    """The Hermite RBF interpolation matrix of f(x) = sum a_j |x - x_j|^3 + b_j . grad_j +
+    linear, for the values (n rows) and gradients (3n rows, point-major) at ``x``, bordered
+    by the linear polynomial's conditions."""
+    n = len(x)
+    d = x[:, None, :] - x[None, :, :]
+    r = np.linalg.norm(d, axis=-1)
+    m = np.zeros((4 * n + 4, 4 * n + 4))
+    m[:n, :n] = r**3 + smoothing * np.eye(n)
+    m[:n, n:4 * n] = (-3.0 * r[..., None] * d).reshape(n, 3 * n)  # value_i, d/dx_j
+    m[n:4 * n, :n] = m[:n, n:4 * n].T
+    hess = (d[..., :, None] * d[..., None, :]) / np.where(r > 0, r, 1.0)[..., None, None]
+    hess += r[..., None, None] * np.eye(3)
+    m[n:4 * n, n:4 * n] = (-3.0 * hess).transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+    del d, r, hess
+    poly = np.zeros((4 * n, 4))
+    poly[:n, 0] = 1.0
+    poly[:n, 1:] = x
+    for k in range(3):
+        poly[n + k: 4 * n: 3, 1 + k] = 1.0
+    m[:4 * n, 4 * n:] = poly
+    m[4 * n:, :4 * n] = poly.T
+    return m
+
+
+def refine_with_hermite(points: np.ndarray, normals: np.ndarray,
+                        smoothing: float = HERMITE_SMOOTHING, progress=None,
+                        max_iterations: int = 500) -> np.ndarray:
+    """Turn ``normals`` (oriented, roughly right) into those of the smoothest implicit
+    surface through the points: the variational energy of VIPSS (Huang, Carr and Ju 2019).
+    A Hermite RBF with the triharmonic kernel |r|^3 that is (nearly) zero at every point and
+    has gradient g_i there has a bending energy g^T H g, H from the inverse of its
+    interpolation matrix; minimising it over unit g_i, from the given normals, spreads
+    information across the whole cloud, where PCA sees 8 neighbours and Poisson smooths.
+    Measured (bench/normals_bench.py): bunny-1000 1.45x -> 1.25x the true-normal Chamfer,
+    bunny-500 1.57x -> 1.38x; 2,000 of the ground truth's vertices 1.99x -> 1.30x (and no
+    point left on the wrong side, from 28).
+    Dense O(n^3): meant for clouds up to :data:`HERMITE_MAX_POINTS`."""
+    from scipy.linalg import lu_factor, lu_solve
+    from scipy.optimize import minimize
+
+    progress = ensure(progress)
+    n = len(points)
+    centre = points.mean(axis=0)
+    x = (points - centre) / max(float(np.abs(points - centre).max()), 1e-300)
+    progress.update("normals", 0.9, detail=f"smoothest surface through {n} points")
+    factors = lu_factor(_hermite_system(x, smoothing), overwrite_a=True, check_finite=False)
+    progress.check()
+    rhs = np.zeros(4 * n + 4)
+
+    def energy(v):
+        progress.check()  # a cancel lands between iterations (each two triangular solves)
+        v = v.reshape(n, 3)
+        length = np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        u = v / length
+        rhs[n:4 * n] = u.ravel()
+        hu = lu_solve(factors, rhs, check_finite=False)[n:4 * n]  # H u
+        grad = 2.0 * hu.reshape(n, 3)
+        grad = (grad - np.einsum("ij,ij->i", grad, u)[:, None] * u) / length
+        return float(u.ravel() @ hu), grad.ravel()
+
+    result = minimize(energy, normals.ravel(), jac=True, method="L-BFGS-B",
+                      options={"maxiter": max_iterations})
+    v = result.x.reshape(n, 3)
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+
+
+def estimate_oriented(points: np.ndarray, k: int = 8, progress=None, refine: int = 12,
+                      hermite_refine: bool = True):
     """(oriented unit normals, report) for a cloud without normals: PCA lines, oriented by
     propagation and the positive-volume rule, then up to ``refine`` Poisson refinement rounds
-    (:func:`refine_with_poisson`; the report says how many ran)."""
+    (:func:`refine_with_poisson`; the report says how many ran) and, for clouds of at most
+    :data:`HERMITE_MAX_POINTS` points, :func:`refine_with_hermite` (``report['hermite']``).
+    ``refine=0`` stops after the orientation."""
     progress = ensure(progress)
     progress.update("normals", 0.1, detail="PCA")
     _, idx = knn(points, k)  # one query serves every step below
@@ -234,13 +330,18 @@ def estimate_oriented(points: np.ndarray, k: int = 8, progress=None, refine: int
     oriented = vote(points, oriented, k, idx=idx)
     oriented, parts = _outward(points, oriented, k, idx)
     rounds = 0
+    hermite = False
     if refine:
         try:
             oriented, rounds = refine_with_poisson(points, oriented, refine, progress=progress)
         except SDFReconError:
             pass  # no surface from the first guess: keep the propagated normals
+        if hermite_refine and len(points) <= HERMITE_MAX_POINTS:
+            oriented = refine_with_hermite(points, oriented, progress=progress)
+            oriented, _ = _outward(points, oriented, k, idx)
+            hermite = True
     return oriented, {"mode": "estimate", "neighbors": k, "segments": int(n_seg),
-                      "parts": int(parts), "refine_iterations": rounds}
+                      "parts": int(parts), "refine_iterations": rounds, "hermite": hermite}
 
 
 def vote(points: np.ndarray, normals: np.ndarray, k: int = 8, iterations: int = 10,

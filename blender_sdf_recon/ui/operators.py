@@ -364,7 +364,8 @@ class _NormalsOperator(_ModalJob):
 
 class SDF_RECON_OT_estimate_normals(_NormalsOperator, bpy.types.Operator):
     """Estimate and orient normals from the points' positions (PCA over neighbours, propagation
-    over a neighbourhood graph, outward by positive volume, Poisson refinement)"""
+    over a neighbourhood graph, outward by positive volume, Poisson refinement; for up to 2,000
+    points the smoothest Hermite surface through them)"""
 
     bl_idname = "sdf_recon.estimate_normals"
     bl_label = "Estimate Normals"
