@@ -191,9 +191,9 @@ def refine_resolution(n_points: int) -> int:
     """Grid of the Poisson refinement rounds for a cloud of ``n_points``: 128 cells at 1,000
     points, scaled with the point spacing (1/sqrt(n) on a surface), in steps of 16 between
     64 and 256. A fixed 128 smoothed denser clouds below the detail their points resolve:
-    on 2,000-8,000 points sampled from the ground-truth bunny the refined normals scored
-    1.76-2.04x the true-normal Chamfer at 128 and 1.31-1.43x at this resolution (bunny-500:
-    1.68x at 128, 1.57x at 96; bench/normals_bench.py has the table)."""
+    on 2,000 / 4,000 / 8,000 of the ground truth's vertices the refined normals scored
+    2.21x / 1.87x / 1.97x the true-normal Chamfer at 128 and 1.99x / 1.34x / 1.25x at this
+    resolution (bench/normals_bench.py, its denser-clouds table)."""
     res = 128.0 * np.sqrt(max(int(n_points), 1) / 1000.0)
     return int(np.clip(16 * round(res / 16), 64, 256))
 
@@ -239,8 +239,9 @@ def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int
 
 
 #: clouds up to this size get the Hermite refinement; it factorises a dense (4n+4)^2 matrix
-#: (n = 2,000: 1.3 GB at its peak, 13-30 s on 2 cores), and denser clouds need it less (PCA
-#: and the Poisson refinement resolve them better)
+#: of doubles (0.5 GB at n = 2,000, where the whole estimate took 35 s on 2 cores in
+#: bench/normals_bench.py), and denser clouds need it less (PCA and the Poisson refinement
+#: resolve them better)
 HERMITE_MAX_POINTS = 2000
 #: how far the Hermite surface may pass from the points, in the units of the cloud scaled to
 #: [-1, 1] (relaxed interpolation: measured better than exact on the bunnies)
