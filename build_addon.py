@@ -5,9 +5,12 @@
     python build_addon.py --platform windows-x64 macos-arm64
 
 Blender ships numpy but not scipy or scikit-image, so each zip bundles those wheels and their
-dependencies (never numpy: a bundled numpy would shadow Blender's own) for one platform, listed
-in the zip's blender_manifest.toml as the extension format requires. Wheels are downloaded with
-pip into build/wheels/<platform>/ once and reused.
+dependencies (never numpy: a bundled numpy would shadow Blender's own) for one platform and for
+every Python the supported Blenders run (3.11: Blender 4.2 to 5.0; 3.13: 5.1 on, and Linux
+distributions' own builds such as Debian's 4.3). They are listed in the zip's
+blender_manifest.toml, as the extension format requires, and Blender installs only the wheels
+that match its platform and Python. Wheels are downloaded with pip into
+build/wheels/<platform>/<python tag>/ once and reused.
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ PACKAGE = ROOT / "blender_sdf_recon"
 BUNDLED = ["scipy==1.15.3", "scikit-image==0.26.0", "networkx==3.6.1", "pillow==13.0.0",
            "imageio==2.38.2", "tifffile==2026.3.3", "packaging==26.4", "lazy_loader==0.6"]
 
+#: Python versions of the supported Blenders -> their wheel ABI tag
+PYTHONS = {"3.11": "cp311", "3.13": "cp313"}
+
 #: Blender platform id -> pip --platform tags (pip does not fall back between manylinux tags)
 PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",
@@ -41,36 +47,48 @@ EXCLUDE_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 
 
 def download_wheels(platform: str, cache: Path) -> list[Path]:
-    target = cache / platform
+    """The bundled wheels for ``platform``, for every Python in :data:`PYTHONS` (pure-Python
+    wheels once)."""
+    by_name: dict[str, Path] = {}
+    for python, abi in PYTHONS.items():
+        for wheel in _download(platform, python, abi, cache / platform / abi):
+            by_name.setdefault(wheel.name, wheel)
+    return sorted(by_name.values(), key=lambda w: w.name)
+
+
+def _download(platform: str, python: str, abi: str, target: Path) -> list[Path]:
     target.mkdir(parents=True, exist_ok=True)
-    have = list(target.glob("*.whl"))
+    have = sorted(target.glob("*.whl"))
     if len(have) >= len(BUNDLED):
-        return sorted(have)
+        return have
     cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-           "--python-version", "3.11", "--implementation", "cp", "--abi", "cp311",
+           "--python-version", python, "--implementation", "cp", "--abi", abi,
            "--dest", str(target), "--quiet", "--disable-pip-version-check"]
     for tag in PLATFORMS[platform]:
         cmd += ["--platform", tag]
     cmd += BUNDLED
-    print(f"[build] downloading wheels for {platform}", flush=True)
+    print(f"[build] downloading wheels for {platform}, Python {python}", flush=True)
     subprocess.run(cmd, check=True)
     wheels = sorted(target.glob("*.whl"))
     if any(w.name.startswith("numpy-") for w in wheels):
         raise SystemExit("refusing to bundle numpy (Blender ships its own)")
     if len(wheels) < len(BUNDLED):
-        raise SystemExit(f"expected {len(BUNDLED)} wheels for {platform}, got "
-                         f"{[w.name for w in wheels]}")
+        raise SystemExit(f"expected {len(BUNDLED)} wheels for {platform} (Python {python}), "
+                         f"got {[w.name for w in wheels]}")
     return wheels
 
 
 def manifest_with(text: str, platform: str, wheels: list[Path]) -> str:
+    """The source manifest with this zip's ``platforms`` and ``wheels`` added before its first
+    table (the source has neither: Blender refuses an empty ``platforms`` list)."""
+    if re.search(r"^(platforms|wheels)\s*=", text, flags=re.M):
+        raise SystemExit("blender_manifest.toml must not set 'platforms' or 'wheels': the build "
+                         "adds them for each zip")
     wheel_list = ",\n".join(f'  "./wheels/{w.name}"' for w in wheels)
-    text = re.sub(r"^platforms = \[\]$", f'platforms = ["{platform}"]', text, flags=re.M)
-    text = re.sub(r"^wheels = \[\]$", f"wheels = [\n{wheel_list},\n]", text, flags=re.M)
-    if f'"{platform}"' not in text or "./wheels/" not in text:
-        raise SystemExit("blender_manifest.toml must keep 'platforms = []' and 'wheels = []' "
-                         "lines for the build to fill")
-    return text
+    added = f'platforms = ["{platform}"]\nwheels = [\n{wheel_list},\n]\n\n'
+    table = re.search(r"^\[", text, flags=re.M)
+    at = table.start() if table else len(text)
+    return text[:at] + added + text[at:]
 
 
 def package_files() -> list[Path]:

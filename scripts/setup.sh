@@ -1,5 +1,9 @@
 #!/usr/bin/env bash
 # Create .venv at the repository root with every pinned package (idempotent, fast when done).
+#   ./scripts/setup.sh           the main venv (Python 3.11, bpy 5.0.1): enough to run everything
+#   ./scripts/setup.sh --tests   also what the whole test suite drives: one venv per other
+#                                supported Blender (scripts/setup_matrix.sh) and a real Blender
+#                                with a window (scripts/setup_real_blender.sh); cached in ~/.cache
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-python3.11}"
@@ -17,4 +21,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     .venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
     .venv/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt
     echo "$want" > "$stamp"
+fi
+if [ "${1:-}" = "--tests" ]; then
+    ./scripts/setup_matrix.sh >/dev/null
+    ./scripts/setup_real_blender.sh
 fi

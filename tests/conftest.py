@@ -66,3 +66,23 @@ def bpy_clean(addon):
     bpy = addon
     bpy.ops.wm.read_homefile(app_template="", use_empty=True)
     return bpy
+
+
+_EXIT_STATUS = 0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    global _EXIT_STATUS
+    _EXIT_STATUS = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """The bpy module of Blender 4.2 LTS crashes while the interpreter shuts down once any
+    property with an ``update`` callback was registered (ten lines without this add-on do it;
+    4.3 and later do not, nor does a real Blender 4.2). When that module was used, leave
+    without the shutdown, after pytest has written its report, so the exit code is the tests'."""
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and tuple(bpy.app.version[:2]) == (4, 2):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS)

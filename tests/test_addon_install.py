@@ -1,10 +1,13 @@
-"""The built extension zip installs into Blender and works from there."""
+"""The built extension zip installs into Blender and works from there; the source folder is an
+extension Blender's own tools accept. These run in every Blender of the version matrix
+(tests/test_matrix.py), with the tool and the Python of that Blender."""
 
 import os
 import subprocess
 import sys
 import textwrap
 import zipfile
+from pathlib import Path
 
 import pytest
 from conftest import ROOT, SHARED
@@ -14,6 +17,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.blender]
 
 @pytest.fixture(scope="module")
 def addon_zip(tmp_path_factory):
+    """The linux-x64 zip: ``SDF_RECON_ADDON_ZIP`` when set (the version matrix builds it once
+    for every Blender it tests), else built here."""
+    given = os.environ.get("SDF_RECON_ADDON_ZIP")
+    if given:
+        return Path(given)
     out = tmp_path_factory.mktemp("dist")
     proc = subprocess.run([sys.executable, str(ROOT / "build_addon.py"), "--out", str(out)],
                           capture_output=True, text=True, timeout=900)
@@ -30,26 +38,56 @@ def test_zip_layout_and_manifest(addon_zip):
     assert "__init__.py" in names and "core/extract.py" in names
     assert not any("__pycache__" in n for n in names)
     wheels = [n for n in names if n.startswith("wheels/")]
-    assert any("scipy-" in w for w in wheels) and any("scikit_image-" in w for w in wheels)
     assert not any(os.path.basename(w).startswith("numpy-") for w in wheels)
     for w in wheels:
         assert f'"./{w}"' in manifest
+    # wheels for both Pythons of the supported Blenders (3.11: 4.2 to 5.0; 3.13: 5.1 on)
+    for tag in ("cp311", "cp313"):
+        assert any(f"scipy-1.15.3-{tag}" in w for w in wheels), tag
+        assert any(f"scikit_image-0.26.0-{tag}" in w for w in wheels), tag
     assert 'id = "blender_sdf_recon"' in manifest and 'blender_version_min = "4.2.0"' in manifest
+    assert 'blender_version_max = "5.4.0"' in manifest
     assert 'platforms = ["linux-x64"]' in manifest
     assert "files = " in manifest and "network" not in manifest.split("[permissions]")[1]
 
 
-def test_blender_validates_the_zip(addon_zip):
+def _extension_tool():
+    """Blender's own extension command-line tool, from the bpy module running the tests."""
     import importlib.util
 
+    import bpy
+
     spec = importlib.util.find_spec("bpy")
-    tool = os.path.join(os.path.dirname(spec.origin), "5.0", "scripts", "addons_core", "bl_pkg",
-                        "cli", "blender_ext.py")
+    major, minor = bpy.app.version[:2]
+    tool = os.path.join(os.path.dirname(spec.origin), f"{major}.{minor}", "scripts",
+                        "addons_core", "bl_pkg", "cli", "blender_ext.py")
     if not os.path.exists(tool):
         pytest.skip("Blender's extension tool is not in this bpy build")
-    proc = subprocess.run([sys.executable, tool, "validate", str(addon_zip)],
+    return tool
+
+
+def test_blender_validates_the_zip(addon_zip):
+    proc = subprocess.run([sys.executable, _extension_tool(), "validate", str(addon_zip)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_blender_validates_and_builds_the_source_folder(tmp_path):
+    """The source folder is an extension as it is (what ``blender --command extension build``
+    does), without the wheels only the zips bundle."""
+    tool = _extension_tool()
+    source = ROOT / "blender_sdf_recon"
+    proc = subprocess.run([sys.executable, tool, "validate", str(source)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = subprocess.run([sys.executable, tool, "build", "--source-dir", str(source),
+                           "--output-dir", str(tmp_path)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    built = list(tmp_path.glob("*.zip"))
+    assert len(built) == 1
+    with zipfile.ZipFile(built[0]) as zf:
+        assert {"blender_manifest.toml", "core/grid.py"} <= set(zf.namelist())
 
 
 PROFILE = textwrap.dedent("""
@@ -63,8 +101,8 @@ PROFILE = textwrap.dedent("""
                 and os.path.abspath(p) != os.path.abspath({repo!r})]
     import bpy, addon_utils, json
     MOD = "bl_ext.user_default.blender_sdf_recon"
-    SITE = os.path.join(os.environ["BLENDER_USER_EXTENSIONS"], ".local", "lib", "python3.11",
-                        "site-packages")
+    SITE = os.path.join(os.environ["BLENDER_USER_EXTENSIONS"], ".local", "lib",
+                        "python{{}}.{{}}".format(*sys.version_info[:2]), "site-packages")
 """)
 
 INSTALL = PROFILE + textwrap.dedent("""
@@ -76,9 +114,11 @@ INSTALL = PROFILE + textwrap.dedent("""
 """)
 
 # a fresh Blender session: the extension's site-packages now comes before the venv's, so the
-# add-on runs on the wheels bundled in the zip (scipy 1.15.3), as in a Blender without extras
+# add-on runs on the wheels bundled in the zip (scipy 1.15.3) for this Python, as in a Blender
+# without extras
+# (the module read the saved preferences when it was imported; an explicit
+# bpy.ops.wm.read_userpref() crashes the 4.2 LTS module)
 USE = PROFILE + textwrap.dedent("""
-    bpy.ops.wm.read_userpref()
     addon_utils.enable(MOD, default_set=True)
     assert addon_utils.check(MOD)[1], "not enabled"
     import scipy, skimage

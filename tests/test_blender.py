@@ -28,6 +28,14 @@ def snapshot(bpy):
             {o.name: len(o.data.vertices) for o in bpy.data.objects if o.type == "MESH"})
 
 
+def evaluated_point_count(bpy, obj) -> int:
+    """Points in the point cloud ``obj``'s modifiers make (the depsgraph lists it as an
+    instance in every Blender from 4.2 on; ``evaluated_geometry()`` exists only from 4.3)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    return sum(len(inst.object.data.points) for inst in dg.object_instances
+               if inst.object.type == "POINTCLOUD" and inst.object.original == obj)
+
+
 def import_bunny(bpy, shared_data, name="bunny-1000.pts"):
     bpy.ops.sdf_recon.import_pts(filepath=str(shared_data(name)))
     return bpy.data.objects[name[:-4]]
@@ -45,9 +53,7 @@ def test_import_makes_a_visible_point_object(bpy_clean, shared_data):
     np.testing.assert_allclose(np.linalg.norm(buf.reshape(-1, 3), axis=1), 1.0, atol=1e-5)
     # loose vertices are not drawn in object mode: the display modifier turns them into points
     assert obj.modifiers["SDF Recon Display"].type == "NODES"
-    dg = bpy.context.evaluated_depsgraph_get()
-    geom = obj.evaluated_get(dg).evaluated_geometry()
-    assert geom.pointcloud is not None and len(geom.pointcloud.points) == 1002
+    assert evaluated_point_count(bpy, obj) == 1002
     assert bpy.context.scene.sdf_recon.points_object == obj
 
 
@@ -258,3 +264,62 @@ def test_insert_large_mesh_in_bulk(bpy_clean):
     assert len(obj.data.polygons) == mesh.num_faces
     assert len(obj.data.vertices) == mesh.num_vertices
     assert len(obj.data.edges) == mesh.num_faces * 3 // 2  # closed: every edge shared by two
+
+
+def full_snapshot(bpy):
+    """Every kind of datablock an import could leave behind, by name."""
+    return {kind: sorted(d.name for d in getattr(bpy.data, kind))
+            for kind in ("objects", "meshes", "node_groups", "materials", "collections")}
+
+
+@pytest.mark.parametrize("where", ["nodes", "second file"])
+def test_a_failed_import_leaves_nothing_behind(bpy_clean, shared_data, monkeypatch, where):
+    """Issue 11: a Blender whose node sockets differ broke the display half-way and left a
+    points object without its display and a half-built node group. Whatever fails while the
+    objects are built, the file is as it was and the error is one line."""
+    bpy = bpy_clean
+    from blender_sdf_recon.blender import display, objects
+
+    bpy.ops.mesh.primitive_cube_add()
+    before = full_snapshot(bpy)
+    paths = [str(shared_data("sphere.pts"))]
+    if where == "nodes":
+        real = display._build_nodes
+
+        def broken(tree):
+            real(tree)  # the materials and every node exist by now
+            raise KeyError('bpy_prop_collection[key]: key "Scale" not found')
+
+        monkeypatch.setattr(display, "_build_nodes", broken)
+    else:
+        paths.append(str(shared_data("bunny-1000.pts")))
+        real = objects.create_points_object
+
+        def second_fails(name, *args, **kw):
+            if name == "bunny-1000":
+                raise RuntimeError("no room left")
+            return real(name, *args, **kw)
+
+        monkeypatch.setattr(objects, "create_points_object", second_fails)
+    folder = str(shared_data("sphere.pts").parent)
+    with pytest.raises(RuntimeError) as info:
+        bpy.ops.sdf_recon.import_pts(directory=folder,
+                                     files=[{"name": p.rsplit("/", 1)[1]} for p in paths])
+    message = str(info.value)
+    assert "nothing was added" in message and "Traceback" not in message
+    assert full_snapshot(bpy) == before
+
+
+def test_an_outdated_display_group_is_replaced_for_its_users(bpy_clean, shared_data):
+    bpy = bpy_clean
+    from blender_sdf_recon.blender import display
+
+    first = import_bunny(bpy, shared_data)
+    old = bpy.data.node_groups[display.GROUP_NAME]
+    old[display._VERSION_KEY] = display._GROUP_VERSION - 1  # as an older add-on left it
+    second = import_bunny(bpy, shared_data, "sphere.pts")
+    groups = [g for g in bpy.data.node_groups if g.name.startswith(display.GROUP_NAME)]
+    assert len(groups) == 1 and groups[0].name == display.GROUP_NAME
+    for obj in (first, second):
+        assert obj.modifiers[display.MODIFIER_NAME].node_group == groups[0]
+    assert evaluated_point_count(bpy, first) == 1002

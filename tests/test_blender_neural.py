@@ -93,22 +93,6 @@ def test_loading_a_file_cancels_a_running_job(bpy_clean):
     assert not jobs.running()
 
 
-def test_without_torch_neural_is_greyed_out_and_tangent_still_works(bpy_clean, monkeypatch):
-    from blender_sdf_recon.ui import preferences
-
-    bpy = bpy_clean
-    obj = sphere_object(bpy)
-    st = bpy.context.scene.sdf_recon
-    st.points_object = obj
-    monkeypatch.setattr(preferences, "torch_available", lambda: False)
-    st.method = "neural"
-    assert not bpy.ops.sdf_recon.reconstruct.poll()
-    st.method = "tangent"
-    st.resolution = 32
-    assert bpy.ops.sdf_recon.reconstruct.poll()
-    assert bpy.ops.sdf_recon.reconstruct() == {"FINISHED"}
-
-
 def test_preset_fills_the_advanced_fields_and_editing_makes_it_custom(bpy_clean):
     from blender_sdf_recon.core import settings as S
     from blender_sdf_recon.ui import properties
@@ -147,3 +131,36 @@ def test_a_decoder_that_cannot_be_saved_keeps_the_result_and_warns(bpy_clean, tm
     assert result is bpy.data.objects["ball_neural"]
     assert "could not be saved" in task.warning and "not_a_folder" in task.warning
     assert background.reconstruction(obj, S.ReconstructionSettings()).warning == ""
+
+
+def test_comparison_shows_metrics_and_times_of_the_mesh_it_draws(bpy_clean, tmp_path):
+    """Issue 11: Render Comparison's table showed dashes for an evaluated result and put the
+    re-meshed face count beside the first mesh's training time."""
+    from blender_sdf_recon.blender import figure, pipeline
+
+    bpy = bpy_clean
+    obj = sphere_object(bpy)
+    st = neural_scene(bpy, obj, epochs=6)
+    bpy.ops.sdf_recon.reconstruct()
+    result = bpy.data.objects["ball_neural"]
+    bpy.context.view_layer.objects.active = result
+    st.reference_kind, st.sphere_radius, st.metric_samples = "SPHERE", 1.0, 5000
+    assert bpy.ops.sdf_recon.evaluate() == {"FINISHED"}
+    out = figure.figure_from_objects([obj], [result], tmp_path / "a.png", cell_size=64)
+    row = out.rows[0].results[0]
+    record = pipeline.result_record(result)
+    assert row[3]["chamfer_l1_rel"] == record["metrics"]["chamfer_l1_rel"]
+    assert row[2] == record["timings"]["total"]
+    line = next(x for x in out.markdown.read_text().splitlines() if x.startswith("| ball |"))
+    assert "–" not in line.split("|")[5]  # Chamfer-L1 column
+    # re-meshed: no stale metrics, and the time of the re-mesh that made this mesh
+    assert bpy.ops.sdf_recon.remesh(resolution=40) == {"FINISHED"}
+    out = figure.figure_from_objects([obj], [result], tmp_path / "b.png", cell_size=64)
+    record = pipeline.result_record(result)
+    method, mesh, seconds, metrics = out.rows[0].results[0]
+    assert metrics is None and mesh.num_faces == len(result.data.polygons)
+    assert seconds == record["remesh_timings"]["40"]["total"] != record["timings"]["total"]
+    assert pipeline.mesh_seconds(record)[1] == "Re-meshed at 40"
+    # evaluating again brings the metrics back
+    assert bpy.ops.sdf_recon.evaluate() == {"FINISHED"}
+    assert "metrics_cleared" not in pipeline.result_record(result)

@@ -1,5 +1,6 @@
 """Evaluate in Blender (metrics, error attribute, colours) and comparison figures."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -85,12 +86,16 @@ def _cells(png, boxes):
 
 @pytest.mark.slow
 def test_figure_command_small(shared_data, tmp_path):
+    # a Blender without torch (5.3 here) still makes figures: of the methods it can run
+    from blender_sdf_recon.core.report import METHOD_TITLES
+
+    second = "neural" if importlib.util.find_spec("torch") else "poisson"
     out = tmp_path / "fig.png"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run(
         [sys.executable, "-m", "blender_sdf_recon", "figure", "--inputs",
          str(shared_data("bunny-1000.pts")), str(shared_data("sphere.pts")), "--gt",
-         str(shared_data("bunny_gt.ply")), "sphere", "--methods", "tangent", "neural",
+         str(shared_data("bunny_gt.ply")), "sphere", "--methods", "tangent", second,
          "--resolution", "32", "--cell-size", "96", "--samples", "5000", "--emd-samples", "200",
          "--preset", "custom", "--hidden-dim", "32", "--num-layers", "4", "--skip-layer", "2",
          "--epochs", "4", "--samples-per-point", "20", "--lr", "1e-3", "--lr-milestones", "",
@@ -99,10 +104,10 @@ def test_figure_command_small(shared_data, tmp_path):
     from PIL import Image
 
     png = Image.open(out)
-    # a label column (at least 60 px) + 4 cells (points, tangent, neural, reference)
+    # a label column (at least 60 px) + 4 cells (points, tangent, second method, reference)
     assert png.size[0] == 60 + 4 * 96 and png.size[1] > 2 * 96
     md = (tmp_path / "fig.md").read_text()
-    assert "Tangent plane" in md and "Neural" in md and "bunny-1000" in md
+    assert "Tangent plane" in md and METHOD_TITLES[second] in md and "bunny-1000" in md
     rows = list(__import__("csv").DictReader(open(tmp_path / "fig.csv")))
     assert len(rows) == 4 and all(float(r["chamfer_l1_rel"]) > 0 for r in rows)
 

@@ -9,6 +9,8 @@ done. Keeping this out of the operators lets scripts and tests drive exactly the
 
 from __future__ import annotations
 
+import time
+
 import bpy
 
 from .. import core
@@ -30,16 +32,23 @@ class BackgroundTask:
         self.job = None
         self.result_object = None
         self._seen_version = -1
+        self._shown_at = -1e9
 
     def start(self) -> BackgroundTask:
         self.job = jobs.start(self.key, lambda progress: self._work(progress))
         return self
 
+    #: seconds between two redraws of the progress at most: every redraw of a Blender window
+    #: costs CPU the worker could use (a window drawn in software took 18.4 s for a training
+    #: that took 10.3 s without a window when the progress was redrawn ten times a second)
+    REDRAW_INTERVAL = 0.25
+
     def changed(self) -> bool:
-        """True once per progress change (redraw only then)."""
+        """True when the progress changed and the last redraw is REDRAW_INTERVAL old."""
         version, _ = self.job.progress.snapshot()
-        if version != self._seen_version:
-            self._seen_version = version
+        now = time.monotonic()
+        if version != self._seen_version and now - self._shown_at >= self.REDRAW_INTERVAL:
+            self._seen_version, self._shown_at = version, now
             return True
         return False
 

@@ -1,6 +1,7 @@
 """Geometry-nodes based display of vertex-only meshes as point clouds.
 
-Targets Blender 5.0 (verified with the ``bpy==5.0.1`` PyPI module).
+Built from nodes and sockets that exist unchanged in every Blender from 4.2 to 5.3; the calls
+that differ between them (modifier inputs, material node trees) go through :mod:`.compat`.
 
 The node group built here turns a mesh that contains only vertices (plus a
 ``FLOAT_VECTOR`` point attribute named ``normal``) into:
@@ -18,6 +19,8 @@ Public API: :func:`ensure_point_display_group`, :func:`add_point_display`.
 """
 
 import bpy
+
+from . import compat
 
 GROUP_NAME = "SDF Recon Point Display"
 MODIFIER_NAME = "SDF Recon Display"
@@ -58,11 +61,7 @@ def _ensure_material(name, color):
     # Workbench (color type MATERIAL) and the solid viewport use diffuse_color.
     mat.diffuse_color = color
     mat.roughness = 0.6
-    # Blender 5.0: materials always have a node tree; ``use_nodes`` is
-    # deprecated.  Older versions need it switched on explicitly.
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    tree = mat.node_tree
+    tree = compat.material_node_tree(mat)
     bsdf = next((n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"), None)
     if bsdf is None:
         tree.nodes.clear()
@@ -166,7 +165,6 @@ def _build_nodes(tree):
     to_tube = node("GeometryNodeCurveToMesh", 300, -350)
     links.new(to_curve.outputs["Curve"], to_tube.inputs["Curve"])
     links.new(profile.outputs["Curve"], to_tube.inputs["Profile Curve"])
-    to_tube.inputs["Scale"].default_value = 1.0
     tube_mat = node("GeometryNodeSetMaterial", 500, -350)
     tube_mat.inputs["Material"].default_value = _ensure_material(NORMAL_MATERIAL_NAME, NORMAL_COLOR)
     links.new(to_tube.outputs["Mesh"], tube_mat.inputs["Geometry"])
@@ -190,26 +188,36 @@ def _build_nodes(tree):
 
 
 def ensure_point_display_group():
-    """Return the "SDF Recon Point Display" geometry node group, creating it
-    (or rebuilding an outdated one) if necessary."""
-    tree = bpy.data.node_groups.get(GROUP_NAME)
-    if tree is None or tree.bl_idname != "GeometryNodeTree":
+    """Return the "SDF Recon Point Display" geometry node group, creating it (or replacing an
+    outdated one) if necessary.
+
+    A new group is built completely before anything uses it: if building fails, it is removed
+    again and an existing group (and the objects using it) is left as it was."""
+    old = bpy.data.node_groups.get(GROUP_NAME)
+    if old is None or old.bl_idname != "GeometryNodeTree":
         # All node tree types share one name space; if a non-geometry tree
         # holds the name, ours got a ".001" suffix, so find it by its marker.
-        tree = next((t for t in bpy.data.node_groups
-                     if t.bl_idname == "GeometryNodeTree" and _VERSION_KEY in t
-                     and t.name.startswith(GROUP_NAME)), None)
-    if tree is not None and _group_is_current(tree):
-        return tree
-    if tree is None:
-        tree = bpy.data.node_groups.new(GROUP_NAME, "GeometryNodeTree")
-    # Groups created from Python are not flagged as modifiers; the flag only
-    # controls whether the group is listed in the modifier's group selector.
-    tree.is_modifier = True
-    tree.description = "Display SDF reconstruction input points (and normals)"
-    _build_interface(tree)
-    _build_nodes(tree)
-    tree[_VERSION_KEY] = _GROUP_VERSION
+        old = next((t for t in bpy.data.node_groups
+                    if t.bl_idname == "GeometryNodeTree" and _VERSION_KEY in t
+                    and t.name.startswith(GROUP_NAME)), None)
+    if old is not None and _group_is_current(old):
+        return old
+    tree = bpy.data.node_groups.new(GROUP_NAME, "GeometryNodeTree")
+    try:
+        # Groups created from Python are not flagged as modifiers; the flag only
+        # controls whether the group is listed in the modifier's group selector.
+        tree.is_modifier = True
+        tree.description = "Display SDF reconstruction input points (and normals)"
+        _build_interface(tree)
+        _build_nodes(tree)
+        tree[_VERSION_KEY] = _GROUP_VERSION
+    except BaseException:
+        bpy.data.node_groups.remove(tree)
+        raise
+    if old is not None:  # an outdated group from an older version: its users get the new one
+        old.user_remap(tree)
+        bpy.data.node_groups.remove(old)
+        tree.name = GROUP_NAME
     return tree
 
 
@@ -218,8 +226,7 @@ def ensure_point_display_group():
 # --------------------------------------------------------------------------
 
 def _set_modifier_input(mod, tree, name, value):
-    item = _input_items(tree)[name]
-    mod[item.identifier] = value
+    compat.set_modifier_input(mod, _input_items(tree)[name].identifier, value)
 
 
 def add_point_display(obj, radius=None, show_normals=False, normal_length=None,

@@ -8,6 +8,8 @@ object's record, a per-vertex ``error`` attribute (distance to the reference, wo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import bpy
 import numpy as np
 
@@ -36,7 +38,7 @@ def reference_from_scene(settings):
     path = bpy.path.abspath(settings.reference_file)
     if not path:
         raise core.SDFReconError("choose a reference mesh file (.ply or .obj).")
-    return core.read_mesh(path), path, False
+    return core.read_mesh(path), Path(path).name, False
 
 
 def evaluation_inputs(obj, reference, world: bool = True):
@@ -94,6 +96,7 @@ def apply_evaluation(obj, output: dict, reference_label: str) -> None:
     mesh.update()
     record = pipeline.result_record(obj) or {}
     record["metrics"] = {k: v for k, v in m.items()}
+    record.pop("metrics_cleared", None)
     record["reference"] = reference_label
     objects.store_json(obj, pipeline.RESULT_KEY, record)
 

@@ -215,7 +215,8 @@ def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
                                     None))
                 continue
             obj, rec = entry
-            row.results.append((method, objects.read_mesh(obj, world=True),
-                                rec.get("timings", {}).get("total", 0.0), rec.get("metrics")))
+            seconds, _ = pipeline.mesh_seconds(rec)
+            row.results.append((method, objects.read_mesh(obj, world=True), seconds or 0.0,
+                                rec.get("metrics")))
         rows.append(row)
     return render_rows(rows, methods, out, engine=engine, cell_size=cell_size)

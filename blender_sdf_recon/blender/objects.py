@@ -6,6 +6,7 @@ on attributes (no Python loop over vertices or faces).
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import bpy
@@ -27,27 +28,53 @@ def world_matrix(obj) -> np.ndarray:
     return _matrix_to_numpy(obj.matrix_world)
 
 
+#: the datablock kinds an import or a reconstruction may create, in the order they are removed
+#: again when it fails (users before what they use)
+_MADE_KINDS = ("objects", "meshes", "node_groups", "materials")
+
+
+@contextlib.contextmanager
+def all_or_nothing():
+    """Undo what the block created if it raises: every object, mesh, node group and material
+    made inside is removed again, so a failed import leaves the file as it was. (Changes to
+    datablocks that existed before are the block's own business: build new ones instead.)"""
+    before = {kind: {idb.session_uid for idb in getattr(bpy.data, kind)} for kind in _MADE_KINDS}
+    try:
+        yield
+    except BaseException:
+        for kind in _MADE_KINDS:
+            datablocks = getattr(bpy.data, kind)
+            for idb in [d for d in datablocks if d.session_uid not in before[kind]]:
+                datablocks.remove(idb)
+        raise
+
+
 def create_points_object(name: str, points: np.ndarray, normals: np.ndarray | None,
                          collection=None, source: str | None = None,
                          point_radius: float | None = None):
     """A mesh object with vertices only, normals in the FLOAT_VECTOR point attribute ``normal``,
-    and a geometry-nodes display so the points are visible (and render) in object mode."""
+    and a geometry-nodes display so the points are visible (and render) in object mode.
+
+    All or nothing: the object is linked into the scene only once it is complete, and if any
+    step fails nothing it made is left behind."""
     points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(points))
-    mesh.attributes["position"].data.foreach_set("vector", points.ravel())
-    if normals is not None:
-        attr = mesh.attributes.new(NORMAL_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
-        attr.data.foreach_set("vector", np.ascontiguousarray(normals, dtype=np.float32).ravel())
-    mesh.update()
-    obj = bpy.data.objects.new(name, mesh)
-    (collection or bpy.context.collection).objects.link(obj)
-    if source:
-        obj[SOURCE_KEY] = source
-    if point_radius is None:
-        point_radius = default_point_radius(points)
-    display.add_point_display(obj, radius=point_radius,
-                              normal_length=max(4.0 * point_radius, 1e-6))
+    with all_or_nothing():
+        mesh = bpy.data.meshes.new(name)
+        mesh.vertices.add(len(points))
+        mesh.attributes["position"].data.foreach_set("vector", points.ravel())
+        if normals is not None:
+            attr = mesh.attributes.new(NORMAL_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
+            attr.data.foreach_set("vector",
+                                  np.ascontiguousarray(normals, dtype=np.float32).ravel())
+        mesh.update()
+        obj = bpy.data.objects.new(name, mesh)
+        if source:
+            obj[SOURCE_KEY] = source
+        if point_radius is None:
+            point_radius = default_point_radius(points)
+        display.add_point_display(obj, radius=point_radius,
+                                  normal_length=max(4.0 * point_radius, 1e-6))
+        (collection or bpy.context.collection).objects.link(obj)
     return obj
 
 

@@ -144,7 +144,7 @@ def default_model_path(object_name: str, folder: str = "") -> str:
     import tempfile
 
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", object_name) or "points"
-    stamp = time.strftime("%Y%m%d-%H%M%S")
+    stamp = time.strftime("%y%m%d-%H%M%S")
     if folder:
         base = Path(bpy.path.abspath(folder))
     elif bpy.data.filepath:
@@ -161,7 +161,8 @@ def default_model_path(object_name: str, folder: str = "") -> str:
             base = Path(tempfile.gettempdir()) / "blender_sdf_recon_models"
     import uuid
 
-    return str(base / f"{safe}_neural_{stamp}_{uuid.uuid4().hex[:6]}.pt")
+    # short enough to read in the sidebar: "bunny-1000_261216-051412_4a8a.pt"
+    return str(base / f"{safe}_{stamp}_{uuid.uuid4().hex[:4]}.pt")
 
 
 def remesh_object(obj, resolution: int, adaptive: bool = True, progress=None,
@@ -213,6 +214,17 @@ def reconstruct_object(obj, settings: ReconstructionSettings | None = None,
     inputs = job_inputs(obj, settings or ReconstructionSettings())
     result = run_job(inputs, progress)
     return finish_job(inputs, result), result
+
+
+def mesh_seconds(record: dict) -> tuple[float | None, str]:
+    """(seconds, what) of the work that made a result's current mesh: its re-mesh when it was
+    re-meshed (the training time belongs to the first mesh), else the reconstruction."""
+    resolution = record.get("resolution")
+    remeshed = record.get("remesh_timings", {}).get(str(resolution)) if resolution else None
+    if remeshed and "total" in remeshed:
+        return remeshed["total"], f"Re-meshed at {resolution}"
+    total = record.get("timings", {}).get("total")
+    return total, "Reconstructed"
 
 
 def result_record(obj) -> dict | None:

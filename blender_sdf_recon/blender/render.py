@@ -19,7 +19,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import display
+from . import compat, display
 
 MESH_COLOR = (0.62, 0.70, 0.82, 1.0)
 REFERENCE_COLOR = (0.66, 0.80, 0.62, 1.0)
@@ -191,11 +191,11 @@ def render_cells(spec: FigureSpec, out_dir: Path) -> list[list[Path]]:
                 row_cols.append(coll)
                 made.append(coll)
             collections.append(row_cols)
-        layer = scene.view_layers[0]
+        layers = compat.layer_collection(scene.view_layers[0]).children
 
         def show_only(target):
             for coll in (c for row_cols in collections for c in row_cols):
-                layer.layer_collection.children[coll.name].exclude = coll is not target
+                layers[coll.name].exclude = coll is not target
 
         for r, row in enumerate(spec.rows):
             pts = np.asarray(row.frame_points, dtype=np.float64)

@@ -659,12 +659,12 @@ def prepare_field(points, normals, settings: ReconstructionSettings, progress=No
         info = {"timings": {"load_model": time.perf_counter() - t0},
                 "model_path": str(Path(ns.load_model).resolve()), "loaded": True}
     else:
-        _set_threads()
+        threads = _set_threads(ns.threads)
         trained = train(points, normals, settings, progress)
         trained.padding = settings.padding
         info = {"timings": dict(trained.history.get("timings", {})),
                 "training": {k: v for k, v in trained.history.items()
-                             if k not in ("timings", "train", "val")},
+                             if k not in ("timings", "train", "val")} | {"threads": threads},
                 "loss_history": {"train": trained.history["train"],
                                  "val": trained.history["val"]}}
         if ns.save_model:
@@ -677,8 +677,29 @@ def prepare_field(points, normals, settings: ReconstructionSettings, progress=No
     return trained.field(progress=progress), info
 
 
-def _set_threads():
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def training_threads(requested: int = 0) -> int:
+    """The CPU threads torch trains with: ``requested``, or for 0 one fewer than the cores
+    (at least one). Every training step waits for its slowest thread, so a thread whose core
+    is busy with anything else (Blender drawing its window, another program) stalls the whole
+    step: on a 2-core machine beside one busy process, the fast preset trained in 37 s with
+    two threads and 9.9 s with one (8.3 s and 9.6 s on the quiet machine), the reference
+    network 3.1x slower with two (bench/threads_bench.py)."""
+    if requested > 0:
+        return int(requested)
+    return max(1, available_cores() - 1)
+
+
+def _set_threads(requested: int = 0) -> int:
     torch = _torch()
-    n = os.cpu_count() or 1
+    n = training_threads(requested)
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+    return n

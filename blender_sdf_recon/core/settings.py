@@ -25,6 +25,7 @@ NORMAL_MODES = [
     ("estimate", "Estimate", "Estimate and orient normals from the positions (PCA + MST)"),
     ("repair", "Repair", "Keep the normals' directions but fix inconsistently flipped ones"),
 ]
+METHOD_LABELS = {m[0]: m[1] for m in METHODS}
 PRESETS = [
     ("fast", "Fast", "Small network, large batches, one-cycle schedule: seconds, not minutes"),
     ("reference", "Reference", "The source documents' DeepSDF recipe, unchanged (slow)"),
@@ -166,6 +167,11 @@ class NeuralSettings:
                           label="Precision")
     device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
                        label="Device")
+    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (one fewer than the "
+                        "machine's cores, at least one: training shares the machine with "
+                        "Blender, and a thread that has to wait for a busy core stalls every "
+                        "step; bench/threads_bench.py)", min=0, max=1024, advanced=True,
+                        label="Threads")
     save_model: str = spec("", "Save the trained decoder to this file (a torch .pt archive); "
                            "empty: next to the .blend in the UI, not saved in the CLI",
                            ui=False, subtype="FILE_PATH", label="Save Model")
@@ -183,8 +189,9 @@ class NeuralSettings:
                                 "epoch numbers separated by commas, e.g. '40,50'.") from None
 
 
-#: NeuralSettings fields a preset does not set: which preset it is, where it runs, its files
-_NOT_PRESET = ("preset", "device", "save_model", "load_model")
+#: NeuralSettings fields a preset does not set: which preset it is, where and on how many threads
+#: it runs, its files
+_NOT_PRESET = ("preset", "device", "threads", "save_model", "load_model")
 #: the fast preset is the NeuralSettings defaults (one place to change it)
 _PRESET_DEFAULTS = {f.name: f.default for f in fields(NeuralSettings) if f.name not in _NOT_PRESET}
 

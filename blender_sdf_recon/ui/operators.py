@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
+import traceback
 
 import bpy
 from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..blender import background, pipeline
+from ..blender import background, objects, pipeline
 from ..core import jobs
 from ..core.errors import SDFReconError
 from ..core.progress import Progress
@@ -31,12 +32,19 @@ def scene_settings(context):
                                           device=preferences.device(context))
 
 
-def _redraw(context) -> None:
+def _redraw(context, viewport: bool = False) -> None:
+    """Redraw the sidebars and the status bar, where progress shows; the 3D viewports only
+    when asked (a result appeared). A progress tick must not redraw the viewport: in a Blender
+    drawing in software (no GPU) one redraw of a 100k-face scene takes ~0.3 s of a core."""
     wm = context.window_manager
     for window in wm.windows:
         for area in window.screen.areas:
-            if area.type in {"VIEW_3D", "STATUSBAR"}:
+            if area.type == "STATUSBAR" or (viewport and area.type == "VIEW_3D"):
                 area.tag_redraw()
+            elif area.type == "VIEW_3D":
+                for region in area.regions:
+                    if region.type == "UI":
+                        region.tag_redraw()
 
 
 class SDF_RECON_OT_import_pts(bpy.types.Operator, ImportHelper):
@@ -81,11 +89,22 @@ class SDF_RECON_OT_import_pts(bpy.types.Operator, ImportHelper):
         # the heavy part of a file without normals runs in the background in the UI
         deferred = not bpy.app.background and context.window is not None
         made, pending = [], []
-        for path, cloud in clouds:
-            obj = pipeline.make_points_object(path, cloud, estimate_now=not deferred)
-            made.append(obj)
-            if cloud.normals is None and deferred:
-                pending.append(obj)
+        try:
+            # all files or none: a failure removes whatever the earlier files made
+            with objects.all_or_nothing():
+                for path, cloud in clouds:
+                    obj = pipeline.make_points_object(path, cloud, estimate_now=not deferred)
+                    made.append(obj)
+                    if cloud.normals is None and deferred:
+                        pending.append(obj)
+        except SDFReconError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:  # a bug: still one line for the user, the scene as it was
+            traceback.print_exc()
+            self.report({"ERROR"}, f"Import failed, nothing was added: {type(exc).__name__}: "
+                                   f"{exc} (details in the system console)")
+            return {"CANCELLED"}
         for obj in context.selected_objects:
             obj.select_set(False)
         for obj in made:
@@ -265,7 +284,7 @@ class _ModalJob:
         if self._workspace is not None:
             self._workspace.status_text_set(None)
             self._workspace = None
-        _redraw(context)
+        _redraw(context, viewport=True)
 
     @staticmethod
     def _select(context, obj):

@@ -11,17 +11,35 @@ from ..core import jobs
 from ..core import settings as S
 from . import operators, preferences
 
+#: what fits the default sidebar width at the default UI scale, read off screenshots of
+#: Debian's Blender 4.3 under Xvfb (tests/test_real_window.py): characters on a full-width
+#: line ("Grid 128 x 128 x 112, about 29.9 MB" fit with its icon), in the label column of a
+#: split row ("Resolution" fits), and on one of two buttons side by side with an icon
+#: ("Estimate Normals" was cut after 13)
+FULL_LINE_CHARS = 35
+SPLIT_LABEL_CHARS = 12
+HALF_BUTTON_CHARS = 11
+
 
 def _draw_fields(layout, pg, cls, advanced: bool, skip=()):
+    """A settings dataclass's fields: menus in the split layout (their labels are short);
+    numbers and switches with the label inside the field, which has the whole width, so long
+    names such as "Cut-off Margin (voxels)" are not cut."""
     for f, meta in S.iter_fields(cls):
         if not meta.get("ui", True) or f.name in skip:
             continue
-        if bool(meta.get("advanced")) == advanced:
+        if bool(meta.get("advanced")) != advanced:
+            continue
+        if meta.get("choices"):
             layout.prop(pg, f.name)
+        else:
+            col = layout.column()
+            col.use_property_split = False
+            col.prop(pg, f.name)
 
 
 def grid_estimate(obj, st) -> str:
-    """'Grid 128 x 120 x 100, about 40 MB' for the chosen object, from its bounding box (cheap
+    """'Grid 128×120×100, about 40 MB' for the chosen object, from its bounding box (cheap
     enough to compute on every redraw)."""
     import numpy as np
 
@@ -35,20 +53,34 @@ def grid_estimate(obj, st) -> str:
         g = gridmod.make_grid(corners, st.resolution, st.padding)
     except SDFReconError:
         return ""
-    cells = " x ".join(str(c) for c in g.cells)
+    cells = "×".join(str(c) for c in g.cells)
     need = gridmod.format_bytes(gridmod.estimate_memory(g, st.adaptive, st.method))
     return f"Grid {cells}, about {need}"
 
 
+def job_lines(state) -> tuple[str, list[str]]:
+    """The progress bar's text and the lines under it, each short enough for the sidebar:
+    "9.7% training" / "epoch 41 of 1000" / "46 s, about 422 s left" / "loss 0.01361"."""
+    bar = f"{100 * state.fraction:.0f}% {state.phase}"
+    lines = [state.detail] if state.detail else []
+    eta = state.eta
+    lines.append(f"{state.elapsed:.0f} s" + (f", about {eta:.0f} s left" if eta is not None
+                                             else ""))
+    if state.train_loss is not None:
+        val = f" (val {state.val_loss:.5f})" if state.val_loss is not None else ""
+        lines.append(f"loss {state.train_loss:.5f}{val}")
+    elif state.val_loss is not None:
+        lines.append(f"val loss {state.val_loss:.5f}")
+    return bar, lines
+
+
 def draw_job(layout, job) -> None:
     _, state = job.progress.snapshot()
-    layout.progress(factor=state.fraction, type="BAR", text=state.line())
-    if state.train_loss is not None or state.val_loss is not None:
-        row = layout.row()
-        if state.train_loss is not None:
-            row.label(text=f"train loss {state.train_loss:.5f}")
-        if state.val_loss is not None:
-            row.label(text=f"val loss {state.val_loss:.5f}")
+    bar, lines = job_lines(state)
+    col = layout.column(align=True)
+    col.progress(factor=state.fraction, type="BAR", text=bar)
+    for line in lines:
+        col.label(text=line)
     op = layout.operator(operators.SDF_RECON_OT_cancel.bl_idname, text="Cancel", icon="CANCEL")
     op.object_name = job.key
 
@@ -71,7 +103,7 @@ class SDF_RECON_PT_main(bpy.types.Panel):
             layout.label(text=f"Using active: {obj.name}", icon="OBJECT_DATA")
         layout.prop(st, "method")
         if st.method == "neural" and not preferences.torch_available():
-            layout.label(text="Neural needs PyTorch (not installed)", icon="ERROR")
+            layout.label(text="Neural needs PyTorch (missing)", icon="ERROR")
         layout.prop(st, "resolution")
         layout.prop(st, "padding")
         estimate = grid_estimate(obj, st)
@@ -79,8 +111,10 @@ class SDF_RECON_PT_main(bpy.types.Panel):
             layout.label(text=estimate, icon="MEMORY")
         layout.prop(st, "normals")
         row = layout.row(align=True)
-        row.operator(operators.SDF_RECON_OT_estimate_normals.bl_idname, icon="NORMALS_VERTEX")
-        row.operator(operators.SDF_RECON_OT_repair_normals.bl_idname, icon="MOD_NORMALEDIT")
+        row.operator(operators.SDF_RECON_OT_estimate_normals.bl_idname, text="Estimate",
+                     icon="NORMALS_VERTEX")
+        row.operator(operators.SDF_RECON_OT_repair_normals.bl_idname, text="Repair",
+                     icon="MOD_NORMALEDIT")
         if obj is not None and "normal" not in obj.data.attributes and not obj.data.polygons:
             layout.label(text="No normals: estimate them, or set Normals to Estimate",
                          icon="ERROR")
@@ -143,16 +177,19 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
         obj = context.active_object
         rec = pipeline.result_record(obj)
         col = layout.column(align=True)
-        col.label(text=f"{obj.name}: {rec.get('method', '?')} from {rec.get('source_object')}")
+        method = rec.get("method", "?")
+        col.label(text=f"{S.METHOD_LABELS.get(method, method)} from {rec.get('source_object')}")
         col.label(text=f"{rec.get('vertices', 0):,} vertices, {rec.get('faces', 0):,} faces")
-        timings = rec.get("timings", {})
-        if "total" in timings:
-            col.label(text=f"{timings['total']:.2f} s")
+        seconds, what = pipeline.mesh_seconds(rec)
+        if seconds is not None:
+            col.label(text=f"{what} in {seconds:.2f} s")
         if rec.get("model_path"):
             row = layout.row(align=True)
             row.prop(context.scene.sdf_recon, "remesh_resolution", text="")
             row.operator(operators.SDF_RECON_OT_remesh.bl_idname, icon="FILE_REFRESH")
-            layout.label(text=f"Decoder: {Path(rec['model_path']).name}", icon="FILE")
+            col = layout.column(align=True)
+            col.label(text="Decoder file:", icon="FILE")
+            col.label(text=Path(rec["model_path"]).name)
         job = jobs.get(obj.name)
         if job is not None and job.running:
             draw_job(layout.column(), job)
@@ -162,6 +199,8 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
             box.label(text=f"Against {rec.get('reference', 'reference')}:")
             for line in _metric_lines(metrics):
                 box.label(text=line)
+        elif rec.get("metrics_cleared"):
+            layout.label(text="Re-meshed: Evaluate again", icon="INFO")
         layout.operator(operators.SDF_RECON_OT_use_result_settings.bl_idname, icon="PRESET")
 
 
@@ -209,8 +248,8 @@ def _metric_lines(m: dict) -> list[str]:
     if m.get("emd_rel") is not None:
         lines.append(f"EMD {100 * m['emd_rel']:.3f}%")
     if "input_mean_rel" in m:
-        lines.append(f"Input to surface: mean {100 * m['input_mean_rel']:.3f}%, max "
-                     f"{100 * m['input_max_rel']:.3f}%")
+        lines.append(f"Points to surface {100 * m['input_mean_rel']:.3f}%")
+        lines.append(f"  (max {100 * m['input_max_rel']:.3f}%)")
     return lines
 
 
@@ -222,8 +261,9 @@ def draw_status(self, context):
     job = running[0]
     _, state = job.progress.snapshot()
     row = self.layout.row()
+    row.ui_units_x = 14  # the status bar's widgets are narrow by default
     row.progress(factor=state.fraction, type="BAR",
-                 text=f"SDF Recon {job.key}: {state.phase} {state.detail}".strip())
+                 text=f"{job.key}: {100 * state.fraction:.0f}% {state.phase}")
 
 
 CLASSES = [SDF_RECON_PT_main, SDF_RECON_PT_advanced, SDF_RECON_PT_result, SDF_RECON_PT_evaluate]

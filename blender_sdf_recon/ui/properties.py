@@ -142,9 +142,10 @@ _top.update({
     "sphere_center": FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
                                          subtype="TRANSLATION"),
     "sphere_radius": FloatProperty(name="Radius", default=1.0, min=1e-9),
-    "reference_file": StringProperty(name="Reference File", subtype="FILE_PATH", default=""),
+    "reference_file": StringProperty(name="File", subtype="FILE_PATH", default="",
+                                     description="A .ply or .obj mesh to score against"),
     "tau_percent": FloatProperty(
-        name="F-score τ (%)", default=1.0, min=0.001, max=100.0,
+        name="F-score τ %", default=1.0, min=0.001, max=100.0,
         description="F-score distance threshold, in percent of the reference's bounding-box "
                     "diagonal"),
     "metric_samples": IntProperty(name="Samples", default=100_000, min=1000, max=10_000_000,
