@@ -26,6 +26,8 @@ from importlib import import_module  # noqa: E402
 _pkg = import_module(__package__)
 core = import_module(__package__ + ".core")
 S = import_module(__package__ + ".core.settings")
+clean = import_module(__package__ + ".core.clean")
+pointio = import_module(__package__ + ".core.pointio")
 
 
 def _flag(name: str, meta) -> str:
@@ -90,15 +92,32 @@ def _echo(line: str) -> None:
 
 def cmd_reconstruct(ns) -> int:
     settings = settings_from_args(ns)
-    out = Path(ns.out)
-    _check_out(out)
+    out = _check_out(ns.out)
+    # everything that can be refused is refused before minutes of work
+    if settings.method != "neural":
+        given = [flag for flag, value in (("--load-model", settings.neural.load_model),
+                                          ("--save-model", settings.neural.save_model)) if value]
+        if given:
+            raise core.SDFReconError(f"{' and '.join(given)} apply to --method neural only "
+                                     f"(this run uses --method {settings.method}).")
+    if settings.neural.save_model:
+        pointio.check_output(settings.neural.save_model, (".pt", ".safetensors"))
+    if ns.blend:
+        pointio.check_output(ns.blend, (".blend",))
     t0 = time.perf_counter()
     cloud = core.read_points(ns.input, require_normals=settings.normals != "estimate")
     progress = core.Progress(echo=None if ns.quiet else _echo)
     result = core.reconstruct(cloud.points, cloud.normals, settings, progress)
     core.write_mesh(out, result.mesh)
     if result.stats.get("model_save_error"):
-        print(f"warning: {result.stats['model_save_error']}", file=sys.stderr)
+        print(f"warning: {result.stats['model_save_error']}; the mesh was written.",
+              file=sys.stderr)
+    cleaning = result.stats.get("cleaning", {})
+    if cleaning.get("warning"):
+        print(f"warning: {cleaning['warning']}", file=sys.stderr)
+    cleaned = clean.summary(cleaning)
+    if cleaned and not ns.json:
+        print(f"points: {cleaned} ({cleaning['points']:,} of {len(cloud):,} used)")
     report = result.stats.get("normals", {})
     if report.get("mode") == "repair" and not ns.json:
         print(f"normals: {100 * report['inconsistent_before']:.1f}% of neighbours disagreed; "
@@ -114,22 +133,18 @@ def cmd_reconstruct(ns) -> int:
         print(json.dumps({"out": str(out), "vertices": result.mesh.num_vertices,
                           "faces": result.mesh.num_faces, "timings": result.timings,
                           "model_path": result.model_path, "seconds": total,
-                          "normals": report}, default=float))
+                          "normals": report, "cleaning": cleaning}, default=float))
     else:
         print(f"{out}: {result.summary()} ({total:.2f} s with file I/O)")
     return 0
 
 
-def _check_out(out: Path) -> None:
-    if out.suffix.lower() not in (".ply", ".obj"):
-        raise core.SDFReconError(f"output '{out}' must end in .ply or .obj.")
-    if not out.parent.exists():
-        raise core.SDFReconError(f"output folder '{out.parent}' does not exist.")
+def _check_out(out) -> Path:
+    return pointio.check_output(out, (".ply", ".obj"))
 
 
 def cmd_remesh(ns) -> int:
-    out = Path(ns.out)
-    _check_out(out)
+    out = _check_out(ns.out)  # resolution and padding are validated like every setting
     progress = core.Progress(echo=None if ns.quiet else _echo)
     result = core.remesh(ns.model, resolution=ns.resolution, padding=ns.padding,
                          adaptive=ns.adaptive, device=ns.device, progress=progress)
@@ -148,13 +163,16 @@ def parse_tau(text: str | None) -> tuple[float | None, float]:
     if text is None:
         return None, 0.01
     text = text.strip()
+    import math
+
     try:
-        if text.endswith("%"):
-            return None, float(text[:-1]) / 100.0
-        return float(text), 0.01
+        value = float(text[:-1]) if text.endswith("%") else float(text)
     except ValueError:
-        raise core.SDFReconError(f"--tau '{text}': give a distance (e.g. 0.002) or a percentage "
-                                 "of the reference's diagonal (e.g. 0.5%).") from None
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise core.SDFReconError(f"--tau '{text}': give a distance above zero (e.g. 0.002) or a "
+                                 "percentage of the reference's diagonal (e.g. 0.5%).")
+    return (None, value / 100.0) if text.endswith("%") else (value, 0.01)
 
 
 def cmd_evaluate(ns) -> int:
@@ -197,6 +215,7 @@ def cmd_figure(ns) -> int:
     if out.suffix.lower() != ".png":
         raise core.SDFReconError(f"output '{out}' must end in .png.")
     out.parent.mkdir(parents=True, exist_ok=True)
+    pointio.check_output(out, (".png",))
     settings = settings_from_args(ns)
     tau, tau_rel = parse_tau(ns.tau)
     if tau is not None:
@@ -277,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reconstruct surface meshes from oriented point clouds through signed "
                     "distance fields.")
     parser.add_argument("--version", action="version", version=_pkg.__version__)
+    parser.add_argument("--debug", action="store_true",
+                        help="print the full traceback of an unexpected error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     rec = sub.add_parser("reconstruct", help="point cloud file -> mesh file",
@@ -402,6 +423,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: still one line (the traceback with --debug)
+        if getattr(ns, "debug", False):
+            import traceback
+
+            traceback.print_exc()
+        print(f"error: internal error: {type(exc).__name__}: {exc} (run again with --debug "
+              "for the traceback, and please report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -294,8 +294,10 @@ def test_adaptive_extraction_of_a_trained_decoder_equals_dense(shared_data):
     cloud = core.read_points(shared_data("bunny-1000.pts"))
     s = core.ReconstructionSettings(method="neural", resolution=128)
     r = core.reconstruct(cloud.points, cloud.normals, s)
-    g = gridmod.make_grid(cloud.points, s.resolution, s.padding)
+    # the decoder works in its points' local frame (world = local + origin)
+    g = gridmod.make_grid(cloud.points - r.decoder.origin, s.resolution, s.padding)
     dense, dstats = extract.extract_dense(r.decoder.field(), g)
+    dense.vertices += r.decoder.origin
     d1 = cKDTree(dense.vertices).query(r.mesh.vertices)[0].max()
     d2 = cKDTree(r.mesh.vertices).query(dense.vertices)[0].max()
     assert max(d1, d2) < g.spacing

@@ -18,6 +18,13 @@ from . import display
 NORMAL_ATTRIBUTE = "normal"
 #: custom property marking an object made by the importer (value: source file)
 SOURCE_KEY = "sdf_recon_source"
+#: georeferenced clouds: the exact (float64) world position of the object's origin, and the
+#: location Blender stored for it (float32, which cannot hold x = 5e5 + 0.123456 exactly)
+ORIGIN_KEY = "sdf_recon_origin"
+ORIGIN_AT_KEY = "sdf_recon_origin_at"
+#: a cloud this many times its own size away from the world origin is imported around a local
+#: origin (float32 vertices would lose more than a millionth of its size)
+FAR_FROM_ORIGIN = 16.0
 
 
 def _matrix_to_numpy(matrix) -> np.ndarray:
@@ -25,7 +32,50 @@ def _matrix_to_numpy(matrix) -> np.ndarray:
 
 
 def world_matrix(obj) -> np.ndarray:
-    return _matrix_to_numpy(obj.matrix_world)
+    """``obj.matrix_world`` as float64, its translation made exact for a georeferenced object
+    (see :func:`exact_translation`)."""
+    m = _matrix_to_numpy(obj.matrix_world)
+    m[:3, 3] = exact_translation(obj, m[:3, 3])
+    return m
+
+
+def exact_translation(obj, stored=None) -> np.ndarray:
+    """Where ``obj``'s origin is in the world, in float64: for an object imported around a
+    local origin, that origin exactly, plus however far the object was moved since."""
+    stored = _matrix_to_numpy(obj.matrix_world)[:3, 3] if stored is None else stored
+    origin, at = obj.get(ORIGIN_KEY), obj.get(ORIGIN_AT_KEY)
+    if origin is None or at is None or obj.parent is not None:
+        return stored
+    return stored + (np.asarray(origin, dtype=np.float64) - np.asarray(at, dtype=np.float64))
+
+
+def local_origin(points: np.ndarray) -> np.ndarray | None:
+    """The local origin a cloud needs in Blender (the centre of its bounding box), or None when
+    float32 vertices hold it as it is."""
+    points = np.asarray(points, dtype=np.float64)
+    if not len(points):
+        return None
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    if float(np.abs(points).max()) > FAR_FROM_ORIGIN * max(size, 1e-30):
+        return 0.5 * (lo + hi)
+    return None
+
+
+def place_at(obj, origin: np.ndarray | None) -> None:
+    """Put ``obj`` at the exact float64 ``origin`` (location as near as float32 gets, the rest
+    in custom properties read by :func:`world_matrix`)."""
+    if origin is None:
+        return
+    obj.location = tuple(float(v) for v in origin)
+    obj[ORIGIN_KEY] = [float(v) for v in origin]
+    obj[ORIGIN_AT_KEY] = [float(v) for v in obj.location]
+
+
+def placement(obj) -> dict:
+    """The custom properties that hold ``obj``'s exact origin (empty for most objects), to give
+    a result made from it: ``target[key] = value`` for each."""
+    return {k: list(obj[k]) for k in (ORIGIN_KEY, ORIGIN_AT_KEY) if obj.get(k) is not None}
 
 
 #: the datablock kinds an import or a reconstruction may create, in the order they are removed
@@ -55,9 +105,16 @@ def create_points_object(name: str, points: np.ndarray, normals: np.ndarray | No
     """A mesh object with vertices only, normals in the FLOAT_VECTOR point attribute ``normal``,
     and a geometry-nodes display so the points are visible (and render) in object mode.
 
+    A cloud far from the world origin (georeferenced: x ~ 5e5, y ~ 4e6) is placed at the
+    centre of its bounding box with local vertex coordinates, since Blender stores vertices in
+    float32; the exact float64 origin is kept on the object (:func:`place_at`).
+
     All or nothing: the object is linked into the scene only once it is complete, and if any
     step fails nothing it made is left behind."""
-    points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    origin = local_origin(points)
+    local = points if origin is None else points - origin
+    points = np.ascontiguousarray(local, dtype=np.float32)
     with all_or_nothing():
         mesh = bpy.data.meshes.new(name)
         mesh.vertices.add(len(points))
@@ -68,6 +125,7 @@ def create_points_object(name: str, points: np.ndarray, normals: np.ndarray | No
                                   np.ascontiguousarray(normals, dtype=np.float32).ravel())
         mesh.update()
         obj = bpy.data.objects.new(name, mesh)
+        place_at(obj, origin)
         if source:
             obj[SOURCE_KEY] = source
         if point_radius is None:

@@ -102,8 +102,9 @@ def job_inputs(obj, settings: ReconstructionSettings) -> JobInputs:
     collection = obj.users_collection[0].name if obj.users_collection else None
     return JobInputs(object_name=obj.name, result_name=f"{obj.name}_{settings.method}",
                      points=pts.copy(), normals=None if normals is None else normals.copy(),
-                     matrix_world=objects.world_matrix(obj), settings=copy.deepcopy(settings),
-                     collection_name=collection)
+                     matrix_world=np.array([list(r) for r in obj.matrix_world]),
+                     settings=copy.deepcopy(settings), collection_name=collection,
+                     extra={"placement": objects.placement(obj)})
 
 
 def run_job(inputs: JobInputs, progress: core.Progress | None = None) -> core.ReconstructionResult:
@@ -121,6 +122,8 @@ def finish_job(inputs: JobInputs, result: core.ReconstructionResult):
     name = objects.unique_name(inputs.result_name)
     obj = objects.insert_mesh(name, result.mesh, matrix_world=inputs.matrix_world,
                               collection=collection)
+    for key, value in inputs.extra.get("placement", {}).items():
+        obj[key] = value  # the result sits where its georeferenced points are, exactly
     result.timings["insert"] = time.perf_counter() - t0
     record = {
         "source_object": inputs.object_name,
@@ -258,11 +261,19 @@ def save_blend(path, name: str, cloud, result: core.ReconstructionResult) -> Non
     """Write a .blend holding the point object and the result (for the CLI's --blend)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    obj = objects.create_points_object(name, cloud.points, result.normals
-                                       if result.normals is not None else cloud.normals,
-                                       collection=scene.collection, source=cloud.path)
+    points = result.points if result.points is not None else cloud.points
+    normals = result.normals if result.normals is not None else cloud.normals
+    obj = objects.create_points_object(name, points, normals, collection=scene.collection,
+                                       source=cloud.path)
+    # the result mesh is in the file's coordinates; in the scene it is local to the points
+    # object, which sits at the cloud's local origin when the cloud is georeferenced
+    offset = objects.exact_translation(obj)
+    local = core.Mesh(result.mesh.vertices - offset, result.mesh.faces, dict(result.mesh.info))
+    local_result = copy.copy(result)
+    local_result.mesh = local
     inputs = JobInputs(object_name=obj.name, result_name=f"{obj.name}_{result.settings.method}",
-                       points=cloud.points, normals=cloud.normals,
-                       matrix_world=objects.world_matrix(obj), settings=result.settings)
-    finish_job(inputs, result)
+                       points=points, normals=normals,
+                       matrix_world=np.array([list(r) for r in obj.matrix_world]),
+                       settings=result.settings, extra={"placement": objects.placement(obj)})
+    finish_job(inputs, local_result)
     bpy.ops.wm.save_as_mainfile(filepath=str(Path(path).resolve()))

@@ -108,8 +108,18 @@ def evaluate(reconstruction, reference, samples: int = 100_000, tau: float | Non
     """All metrics of ``reconstruction`` against ``reference`` (each a Mesh or Sphere).
 
     ``tau`` is absolute; when None it is ``tau_rel`` times the reference's diagonal.
-    A mesh without faces or of zero area cannot be scored: :class:`SDFReconError` says which.
+    A mesh without faces or of zero area cannot be scored: :class:`SDFReconError` says which,
+    as it does for sample counts below one (EMD: below zero) and a NaN or non-positive tau.
     """
+    import math
+
+    for name, value, least in (("samples", samples, 1), ("emd_samples", emd_samples, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise SDFReconError(f"{name} is {value}; it must be a whole number of at least "
+                                f"{least}.")
+    for name, value in (("tau", tau), ("tau_rel", tau_rel)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise SDFReconError(f"{name} is {value}; it must be a finite distance above zero.")
     for label, obj in (("reconstruction", reconstruction), ("reference", reference)):
         if isinstance(obj, Mesh) and not obj.face_areas().sum() > 0:
             what = "has no faces" if obj.num_faces == 0 else "has zero area"

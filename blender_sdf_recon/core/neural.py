@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import modelfile
 from .errors import ModelFileError, ResourceError, SDFReconError
 from .progress import Progress, ensure
 from .settings import NeuralSettings, ReconstructionSettings
@@ -29,6 +30,9 @@ MODEL_FORMAT = "blender_sdf_recon.decoder"
 #: more training samples than this are refused (each costs about 40 bytes with its target)
 MAX_SAMPLES = 40_000_000
 MODEL_VERSION = 1
+#: decoders with more weights than this are refused before they are built (a file saying
+#: 60000 x 32 would otherwise ask for 14 GB); the reference recipe has 1.8 million
+MAX_DECODER_PARAMETERS = 64_000_000
 #: the settings fields that define the network's shape (what a saved file must match)
 ARCH_FIELDS = ("hidden_dim", "num_layers", "skip_layer", "weight_norm", "activation", "dropout")
 
@@ -50,6 +54,7 @@ def _torch():
 def build_decoder(ns: NeuralSettings, init_radius: float = 0.5):
     """The decoder described by ``ns`` (an ``nn.Module`` mapping (B, 3) -> (B, 1)).
     ``init_radius``: the sphere a geometric initialisation starts from (normalised units)."""
+    check_decoder_size(ns)
     torch = _torch()
     nn = torch.nn
 
@@ -245,40 +250,48 @@ def make_samples(points: np.ndarray, normals: np.ndarray, ns: NeuralSettings, se
 
 
 class SpaceSampler:
-    """Points uniform in the padded bounding box with tangent-method targets: the nearest
-    plane's distance inside the trusted band, the region's sign (outside when connected to the
-    box boundary) times the distance beyond it.
+    """Points uniform in the padded bounding box, away from the surface: their target's size
+    is the tangent method's (the nearest plane's distance in the trusted band, the distance to
+    the points beyond it), its sign that of a coarse Poisson indicator of the cloud.
+
+    The sign used to come from the tangent method too (the nearest plane, or the region's
+    side), and one wrongly oriented normal then turned a whole band or region: on the thin
+    stick figure with 10% of its normals flipped and repaired (14 of 1,000 left wrong on limbs
+    thinner than the spacing) the decoder reached 0.206% Chamfer against 0.080% with clean
+    normals. The Poisson indicator integrates every point, so a few wrong normals do not move
+    its sign far from the surface: 0.103% from the same repaired normals, the clean clouds
+    unchanged (bench/repair_bench.py).
 
     Samples whose target is under ``min_distance`` are dropped: near the surface a nearest plane
     is a facet (it sags between points), and the surface samples describe that region better;
     beyond the loss's clamp distance only the sign matters, which is what these samples are
     for."""
 
+    #: cells of the Poisson grid that signs the samples (a 64- and a 128-cell grid gave the
+    #: same results; the samples lie at least the loss clamp, about two cells, from the surface)
+    SIGN_RESOLUTION = 64
+
     def __init__(self, points, normals, padding=0.1, coarse=32):
-        from .extract import region_signs
         from .grid import make_grid
+        from .poisson import prepare_field
+        from .settings import ReconstructionSettings
         from .tangent import TangentPlaneField, cutoff_distance
 
         g = make_grid(points, coarse, padding, multiple=1)
         self.grid = g
         self.field = TangentPlaneField(points, normals,
                                        cutoff_distance(points, 4.0, g.spacing, 2.0))
-        lattice = np.stack(np.meshgrid(*[np.arange(s) for s in g.shape], indexing="ij"),
-                           axis=-1).reshape(-1, 3)
-        values, valid = self.field(g.coords(lattice))
-        self.region = values.reshape(g.shape)
-        region_signs(self.region, valid.reshape(g.shape))
+        settings = ReconstructionSettings(method="poisson", resolution=self.SIGN_RESOLUTION,
+                                          padding=padding)
+        self.sign_field, _ = prepare_field(
+            points, normals, make_grid(points, self.SIGN_RESOLUTION, padding), settings)
 
     def draw(self, count, rng, min_distance=0.0):
-        g = self.grid
-        lo, hi = g.bounds()
+        lo, hi = self.grid.bounds()
         q = lo + rng.random((count, 3)) * (hi - lo)
-        v, ok = self.field(q)
-        nearest = np.rint((q - lo) / g.spacing).astype(np.int64)
-        for a in range(3):
-            np.clip(nearest[:, a], 0, g.shape[a] - 1, out=nearest[:, a])
-        sign = np.sign(self.region[nearest[:, 0], nearest[:, 1], nearest[:, 2]])
-        target = np.where(ok, v, np.where(sign < 0, -1.0, 1.0) * np.abs(v))
+        v, _ = self.field(q)
+        sign = np.where(self.sign_field(q)[0] < 0, -1.0, 1.0)
+        target = sign * np.abs(v)
         keep = np.abs(target) >= min_distance
         return q[keep].astype(np.float32), target[keep].reshape(-1, 1).astype(np.float32)
 
@@ -349,11 +362,14 @@ class Trained:
         self.device = device
         #: the grid padding the decoder was extracted with (re-meshing defaults to it)
         self.padding = 0.1
+        #: the local origin of the points it was trained on: world = local + origin
+        self.origin = np.zeros(3)
 
     def field(self, batch: int = 1 << 12, progress: Progress | None = None):
-        """An extraction field: world points -> SDF in world units (float32). Points go
-        through the network ``batch`` at a time: chunks whose activations fit the CPU cache
-        (4096 x 128 floats) evaluate float32 several times faster than big ones."""
+        """An extraction field: points in the decoder's frame (world minus ``origin``) -> SDF
+        in world units (float32). Points go through the network ``batch`` at a time: chunks
+        whose activations fit the CPU cache (4096 x 128 floats) evaluate float32 several times
+        faster than big ones."""
         torch = _torch()
         model, center, scale = self.model, self.center, self.scale
         device = self.device or next(model.parameters()).device
@@ -564,11 +580,9 @@ def validate(model, x, y, clamp: float, dtype=None, batch: int = 1 << 15) -> flo
 
 
 def save(trained: Trained, path) -> Path:
-    """Weights plus the settings and normalisation needed to use them, as a plain dict of tensors
-    and basic types (loadable with ``weights_only=True``)."""
-    torch = _torch()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Weights plus the settings, normalisation and origin needed to use them: safetensors for
+    a ``.safetensors`` path (no pickle), else a torch archive of plain tensors (loadable with
+    ``weights_only=True``). See :mod:`.modelfile`."""
     state = {k: v.detach().cpu().contiguous() for k, v in trained.model.state_dict().items()}
     meta = {
         "format": MODEL_FORMAT,
@@ -577,71 +591,124 @@ def save(trained: Trained, path) -> Path:
         "center": [float(v) for v in trained.center],
         "scale": float(trained.scale),
         "bounds": [[float(v) for v in trained.bounds[0]], [float(v) for v in trained.bounds[1]]],
+        "origin": [float(v) for v in trained.origin],
         "history": json.dumps({k: v for k, v in trained.history.items() if k != "timings"},
                               default=float),
         "padding": float(trained.padding),
     }
-    tmp = path.with_name(path.name + ".part")
-    torch.save({"meta": meta, "state_dict": state}, tmp)
-    os.replace(tmp, path)
-    return path
+    return modelfile.write(path, meta, state)
+
+
+def decoder_parameters(ns: NeuralSettings) -> int:
+    """How many numbers the decoder ``ns`` describes, computed before anything is allocated."""
+    width, depth, skip = ns.hidden_dim, ns.num_layers, ns.skip_layer
+    total, fan_in = 0, 3
+    for i in range(depth):
+        last = i == depth - 1
+        out = 1 if last else (width - 3 if skip and i + 1 == skip else width)
+        total += fan_in * out + out + (out if ns.weight_norm and not last else 0)
+        fan_in = width if skip and i + 1 == skip else out
+    return total + 1  # the PReLU slope, if any
+
+
+def check_decoder_size(ns: NeuralSettings, what: str = "the decoder") -> None:
+    n = decoder_parameters(ns)
+    if n > MAX_DECODER_PARAMETERS:
+        raise ResourceError(f"{what} has {n:,} weights ({ns.num_layers} layers of "
+                            f"{ns.hidden_dim}; about {4 * n / 1024**3:.1f} GB), more than the "
+                            f"{MAX_DECODER_PARAMETERS:,} this add-on builds. Use fewer or "
+                            "narrower layers.")
+
+
+def _finite(value, length: int | None = None) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        array = np.array([np.nan])
+    if not np.isfinite(array).all() or array.shape != ((length,) if length else ()):
+        raise ValueError(f"{str(value)[:80]} is not {length or 'a'} finite number(s)")
+    return array
+
+
+def _meta_fields(p: Path, meta) -> dict:
+    """Everything a model file says about its decoder, checked with the rules user settings
+    follow (a file is input like any other: its numbers may be NaN, strings or absurd)."""
+    from .settings import check_value, iter_fields
+
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
+        raise ModelFileError(f"{p.name}: not a decoder saved by blender_sdf_recon.")
+    if meta.get("version") != MODEL_VERSION:
+        raise ModelFileError(f"{p.name}: saved by an incompatible version (format "
+                             f"{meta.get('version')!r:.20}, this add-on reads {MODEL_VERSION}).")
+    try:
+        values = json.loads(meta["settings"])
+        if not isinstance(values, dict):
+            raise ValueError("the settings are not a JSON object")
+        known = {f.name: (f, m) for f, m in iter_fields(NeuralSettings)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"unknown setting(s) {', '.join(map(str, unknown))[:80]}")
+        for name, value in values.items():
+            check_value(name, value, known[name][0].default, known[name][1])
+        ns = NeuralSettings(**values)
+        ns.milestones()
+        center = _finite(meta["center"], 3)
+        scale = float(_finite(meta["scale"]))
+        if not scale > 0:
+            raise ValueError(f"scale {scale} is not positive")
+        lo, hi = _finite(meta["bounds"][0], 3), _finite(meta["bounds"][1], 3)
+        if not (lo <= hi).all():
+            raise ValueError("its bounds are inverted")
+        padding = float(_finite(meta.get("padding", 0.1)))
+        if not 0.0 <= padding <= 2.0:
+            raise ValueError(f"padding {padding} is outside 0..2")
+        origin = _finite(meta.get("origin", [0.0, 0.0, 0.0]), 3)
+        history = json.loads(meta.get("history", "{}"))
+        if not isinstance(history, dict):
+            history = {}
+    except (KeyError, TypeError, ValueError, IndexError, SDFReconError) as exc:
+        raise ModelFileError(f"{p.name}: the model's settings are damaged ({exc}).") from None
+    return {"settings": ns, "center": center, "scale": scale, "bounds": (lo, hi),
+            "padding": padding, "origin": origin, "history": history}
 
 
 def load(path, device: str = "cpu") -> Trained:
-    """Load a saved decoder. Never executes code from the file: ``torch.load(weights_only=True)``
-    accepts only tensors and plain containers; anything else is refused."""
-    import pickle
-    import zipfile
-
+    """Load a saved decoder. Never executes code from the file (safetensors, or a torch archive
+    read with ``weights_only=True``); every value in it is validated, the decoder's size is
+    bounded before it is built, and the weights must have exactly the shapes it describes."""
     torch = _torch()
     p = Path(path)
-    if not p.is_file():
-        raise ModelFileError(f"model file not found: {p}.")
-    with open(p, "rb") as fh:
-        magic = fh.read(4)
-    if magic != b"PK\x03\x04":  # torch.save writes a zip archive; anything else is not ours
-        raise ModelFileError(f"{p.name}: refused to load: not a decoder saved by this add-on "
-                             "(not a PyTorch archive; an unknown pickle can run code when "
-                             "loaded).")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise ModelFileError(f"{p.name}: refused to load: it holds Python objects other than "
-                             "plain tensors, and loading such a file can run code. Only "
-                             "decoders saved by this add-on can be loaded.") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as exc:
-        raise ModelFileError(f"{p.name}: cannot read the model file: it is truncated or not a "
-                             f"saved decoder ({type(exc).__name__}).") from None
-    if not isinstance(blob, dict) or not isinstance(blob.get("meta"), dict) or \
-            blob["meta"].get("format") != MODEL_FORMAT:
-        raise ModelFileError(f"{p.name}: not a decoder saved by blender_sdf_recon.")
-    meta = blob["meta"]
-    if meta.get("version") != MODEL_VERSION:
-        raise ModelFileError(f"{p.name}: saved by an incompatible version (format "
-                             f"{meta.get('version')}, this add-on reads {MODEL_VERSION}).")
-    try:
-        ns = NeuralSettings(**json.loads(meta["settings"]))
-        center, scale = np.asarray(meta["center"], dtype=np.float64), float(meta["scale"])
-        bounds = (np.asarray(meta["bounds"][0]), np.asarray(meta["bounds"][1]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ModelFileError(f"{p.name}: the model's settings are damaged ({exc}).") from None
+    meta, state = modelfile.read(p)
+    fields = _meta_fields(p, meta)
+    ns = fields["settings"]
     ns.device = device
-    model = build_decoder(ns)
     try:
-        model.load_state_dict(blob["state_dict"], strict=True)
+        check_decoder_size(ns, f"{p.name}: the decoder in it")
+    except ResourceError as exc:
+        raise ModelFileError(str(exc)) from None
+    model = build_decoder(ns)
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    given = {k: tuple(v.shape) for k, v in state.items()}
+    if expected != given:
+        wrong = sorted(set(expected) ^ set(given)) or sorted(
+            k for k in expected if expected[k] != given[k])
+        raise ModelFileError(f"{p.name}: the weights do not match the decoder described in the "
+                             f"file ({', '.join(wrong)[:120]}).")
+    try:
+        model.load_state_dict({k: torch.from_numpy(np.array(v, dtype=np.float32))
+                               for k, v in state.items()}, strict=True)
     except (RuntimeError, KeyError, TypeError) as exc:
         first = str(exc).strip().splitlines()[0]
         raise ModelFileError(f"{p.name}: the weights do not match the decoder described in the "
                              f"file ({first}).") from None
+    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+        raise ModelFileError(f"{p.name}: the weights hold NaN or infinite values.")
     dev = resolve_device(device)
     model.to(dev).eval()
-    history = {}
-    try:
-        history = json.loads(meta.get("history", "{}"))
-    except ValueError:
-        pass
-    trained = Trained(model, center, scale, ns, bounds, history, dev)
-    trained.padding = float(meta.get("padding", 0.1))
+    trained = Trained(model, fields["center"], fields["scale"], ns, fields["bounds"],
+                      fields["history"], dev)
+    trained.padding = fields["padding"]
+    trained.origin = fields["origin"]
     return trained
 
 
@@ -649,32 +716,69 @@ def load(path, device: str = "cpu") -> Trained:
 # the pipeline hook
 
 
-def prepare_field(points, normals, settings: ReconstructionSettings, progress=None):
-    """Train (or load) a decoder and return (field, info) for :func:`core.reconstruct`."""
+def prepare_field(points, normals, settings: ReconstructionSettings, progress=None,
+                  origin=None):
+    """Train (or load) a decoder and return (field, info) for :func:`core.reconstruct`.
+
+    ``points`` are local coordinates around ``origin`` (world = local + origin); a trained
+    decoder keeps the origin (saved with it), and a loaded one is evaluated in its own frame."""
     progress = ensure(progress)
     ns = settings.neural
+    origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     if ns.load_model:
         t0 = time.perf_counter()
         trained = load(ns.load_model, ns.device)
         info = {"timings": {"load_model": time.perf_counter() - t0},
                 "model_path": str(Path(ns.load_model).resolve()), "loaded": True}
-    else:
-        threads = _set_threads(ns.threads)
-        trained = train(points, normals, settings, progress)
-        trained.padding = settings.padding
-        info = {"timings": dict(trained.history.get("timings", {})),
-                "training": {k: v for k, v in trained.history.items()
-                             if k not in ("timings", "train", "val")} | {"threads": threads},
-                "loss_history": {"train": trained.history["train"],
-                                 "val": trained.history["val"]}}
-        if ns.save_model:
-            try:
-                info["model_path"] = str(save(trained, ns.save_model).resolve())
-            except OSError as exc:  # keep minutes of training even if the folder is read-only
-                info["model_save_error"] = (f"the decoder could not be saved to "
-                                            f"{ns.save_model}: {exc.strerror or exc}")
+        shift = origin - trained.origin  # these points' frame -> the decoder's frame
+        field = trained.field(progress=progress)
+        if np.any(shift):
+            inner = field
+
+            def field(q):
+                return inner(np.asarray(q, dtype=np.float64) + shift)
+        _check_fits(field, points, ns.load_model)
+        info["trained"] = trained
+        return field, info
+    threads = _set_threads(ns.threads)
+    trained = train(points, normals, settings, progress)
+    trained.padding = settings.padding
+    trained.origin = origin
+    info = {"timings": dict(trained.history.get("timings", {})),
+            "training": {k: v for k, v in trained.history.items()
+                         if k not in ("timings", "train", "val")} | {"threads": threads},
+            "loss_history": {"train": trained.history["train"],
+                             "val": trained.history["val"]}}
+    if ns.save_model:
+        try:
+            info["model_path"] = str(save(trained, ns.save_model).resolve())
+        except (OSError, RuntimeError) as exc:
+            # keep minutes of training (and the mesh) even if the folder is read-only
+            reason = getattr(exc, "strerror", None) or str(exc).splitlines()[0]
+            info["model_save_error"] = (f"the decoder could not be saved to {ns.save_model}: "
+                                        f"{reason}")
     info["trained"] = trained
     return trained.field(progress=progress), info
+
+
+#: a loaded decoder whose zero set lies farther than this fraction of the points' bounding-box
+#: diagonal from most of the points was trained on something else
+MISFIT = 0.05
+
+
+def _check_fits(field, points, path) -> None:
+    """Refuse a loaded decoder that does not describe these points (a sphere's decoder loaded
+    for the bunny), with a message that says so instead of a mesh of the wrong shape."""
+    sample = points[:: max(1, len(points) // 2000)]
+    values, _ = field(sample)
+    diag = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    typical = float(np.median(np.abs(values)))
+    if not typical <= MISFIT * diag:
+        raise SDFReconError(f"the decoder {Path(path).name} does not describe these points: "
+                            f"its surface is {typical:.3g} from them on average "
+                            f"({100 * typical / diag:.1f}% of their size), so it was trained on "
+                            "another cloud (or another placement of it). Train a new decoder, "
+                            "or load the one made for these points.")
 
 
 def available_cores() -> int:

@@ -4,14 +4,28 @@ Text point files hold one point per line, ``x y z nx ny nz`` (or ``x y z`` witho
 numbers separated by any whitespace; blank lines and ``#`` comments are skipped and CRLF line ends
 are accepted. Every problem is reported as an :class:`~.errors.InputFileError` naming the file and
 line, what was wrong and how to fix it.
+
+Hostile files are bounded by what they hold: only regular files are read (a FIFO or a device
+such as ``/dev/zero`` is refused, symlinks are followed first), never more bytes than the file's
+size, and every count in a PLY header or a face list is checked against the bytes that are really
+there before anything is allocated. Large files stream: text is parsed in chunks of a few MB
+into arrays sized from a first pass that counts the lines, and binary PLY is read record block by
+record block, so reading peaks at about the size of the arrays returned plus one chunk.
+
+Writers keep full precision (positions as PLY ``double``, 17 significant digits in text), so
+georeferenced coordinates (x ~ 5e5, y ~ 4e6 and beyond) survive a round trip, and a file appears
+complete or not at all (written to ``.part``, then renamed; the ``.part`` is removed on failure).
 """
 
 from __future__ import annotations
 
+import io
 import os
 import re
+import stat
 import sys
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +39,10 @@ MESH_SUFFIXES = (".ply", ".obj")
 #: shown in messages about files without normals
 ESTIMATE_HINT = ("estimate them with --estimate-normals (CLI) or 'Estimate Normals' in the "
                  "SDF Recon panel")
+#: bytes of text parsed at a time (whole lines)
+CHUNK_BYTES = 1 << 22
+#: binary PLY records read at a time
+CHUNK_RECORDS = 1 << 20
 
 
 @dataclass
@@ -47,16 +65,6 @@ class PointCloud:
 # validation shared by every reader
 
 
-def _line_numbers(lines: list[str]) -> np.ndarray:
-    """1-based line numbers of the data lines (not blank, not only a comment)."""
-    out = []
-    for number, line in enumerate(lines, start=1):
-        body = line.split("#", 1)[0]
-        if body.strip():
-            out.append(number)
-    return np.asarray(out, dtype=np.int64)
-
-
 def _describe_lines(numbers: np.ndarray, limit: int = 5) -> str:
     shown = ", ".join(str(int(n)) for n in numbers[:limit])
     if len(numbers) > limit:
@@ -66,12 +74,13 @@ def _describe_lines(numbers: np.ndarray, limit: int = 5) -> str:
 
 def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
                    line_of=None, require_normals: bool = True, min_points: int = 4,
-                   unit: str = "line") -> PointCloud:
+                   unit: str = "line", own: bool = False) -> PointCloud:
     """Check a cloud for the problems that would make a reconstruction fail or lie.
 
     ``line_of(rows)`` maps row indices to the file's line numbers for messages (identity+1 when
     not given). ``unit`` names what those numbers count: "line" (a text line of the file) or,
-    for a binary file, "vertex". Normals come back normalised.
+    for a binary file, "vertex". Normals come back normalised (in place when ``own``: the
+    caller's arrays are never changed otherwise).
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     if line_of is None:
@@ -87,6 +96,9 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
     bad = ~np.isfinite(points).all(axis=1)
     if normals is not None:
         normals = np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3)
+        if len(normals) != len(points):
+            raise InputFileError(path, f"{len(points)} points but {len(normals)} normals; give "
+                                 "one normal per point.")
         bad |= ~np.isfinite(normals).all(axis=1)
     if bad.any():
         rows = np.nonzero(bad)[0]
@@ -99,8 +111,9 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
             raise MissingNormalsError(path, "the points have no normals (3 numbers per line: x y z)"
                                       f". This method needs oriented normals: {ESTIMATE_HINT}.")
     else:
-        length = np.linalg.norm(normals, axis=1)
-        zero = length < 1e-12
+        # divide by the largest component first, so that no square overflows (or underflows)
+        scale = np.abs(normals).max(axis=1)
+        zero = ~(scale > 0)
         if zero.any():
             rows = np.nonzero(zero)[0]
             lines = line_of(rows)
@@ -108,7 +121,10 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
                                  f"{_describe_lines(lines)}). Give those points a direction, "
                                  "remove them, or estimate normals instead.",
                                  line=int(lines[0]) if at_line else None)
-        normals = normals / length[:, None]
+        unit_normals = normals if own else normals.copy()
+        unit_normals /= scale[:, None]
+        unit_normals /= np.sqrt(np.einsum("ij,ij->i", unit_normals, unit_normals))[:, None]
+        normals = unit_normals
     if len(points) < min_points:
         raise InputFileError(path, f"only {len(points)} point(s); at least {min_points} are "
                              "needed to reconstruct a surface.")
@@ -116,58 +132,105 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
 
 
 # --------------------------------------------------------------------------------------------
-# text formats
+# files
 
 
-def _check_path(path) -> Path:
+def _check_path(path) -> tuple[Path, int]:
+    """The path and its size in bytes, if it is a regular file we can read."""
     p = Path(path)
-    if not p.exists():
+    try:
+        st = os.stat(p)  # follows symlinks: a link to /dev/zero is a device
+    except FileNotFoundError:
         hint = "" if p.is_absolute() else f" (a relative path is resolved from {os.getcwd()})"
-        raise InputFileError(p, f"file not found: {p}. Check the path{hint}.")
-    if p.is_dir():
+        raise InputFileError(p, f"file not found: {p}. Check the path{hint}.") from None
+    except OSError as exc:
+        raise InputFileError(p, f"cannot be read: {exc.strerror or exc}.") from None
+    if stat.S_ISDIR(st.st_mode):
         raise InputFileError(p, "is a directory, not a file. Choose a point cloud file inside it.")
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a named pipe (FIFO)" if stat.S_ISFIFO(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise InputFileError(p, f"is {kind}, not a regular file; only files on disk can be "
+                             "read (save the data to a file first).")
+    return p, st.st_size
+
+
+@contextmanager
+def _open(p: Path):
+    try:
+        fh = open(p, "rb")
+    except OSError as exc:
+        raise InputFileError(p, f"cannot be opened: {exc.strerror or exc}.") from None
+    with fh:
+        yield fh
+
+
+def check_output(path, suffixes=None) -> Path:
+    """Refuse an output path before any work is done: a folder, a missing folder, a wrong
+    suffix. Returns it as a Path."""
+    p = Path(path)
+    if suffixes is not None and p.suffix.lower() not in suffixes:
+        raise InputFileError(p, f"the output must end in {' or '.join(suffixes)}.")
+    if p.is_dir():
+        raise InputFileError(p, "is a folder; give a file name for the output.")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputFileError(p, f"the output folder '{parent}' does not exist.")
+    if not os.access(parent, os.W_OK):
+        raise InputFileError(p, f"the output folder '{parent}' is not writable.")
     return p
 
 
-def _read_text(p: Path) -> str:
-    data = p.read_bytes()
-    if b"\0" in data[:4096]:
-        raise InputFileError(p, "looks like a binary file, not text. Expected lines of numbers "
-                             "x y z nx ny nz.")
-    return data.decode("utf-8-sig", errors="replace")  # -sig: a Windows BOM is not a number
+@contextmanager
+def _atomic(path, mode: str = "wb", newline=None):
+    """Write ``path`` through ``path.part``: renamed when the block succeeds, removed if not."""
+    p = Path(path)
+    if p.is_dir():
+        raise InputFileError(p, "is a folder; give a file name for the output.")
+    tmp = p.with_name(p.name + ".part")
+    try:
+        with open(tmp, mode, newline=newline) as fh:
+            yield fh
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
 
+
+# --------------------------------------------------------------------------------------------
+# text formats
 
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$",
                      re.IGNORECASE)
 
 
-def _diagnose_text(p: Path, lines: list[str]) -> None:
-    """Find the first line that breaks the format and raise an error naming it."""
-    columns = None
-    first_line = None
-    for number, line in enumerate(lines, start=1):
-        tokens = line.split("#", 1)[0].split()
-        if not tokens:
-            continue
-        for col, token in enumerate(tokens, start=1):
-            if not _NUMBER.match(token):
-                raise InputFileError(p, f"'{token}' (column {col}) is not a number. Each line "
-                                     "must hold only numbers: x y z nx ny nz.", line=number)
-        if columns is None:
-            columns, first_line = len(tokens), number
-            continue
-        if len(tokens) != columns:
-            if columns == 1 and len(tokens) in (4, 7):
-                raise InputFileError(p, "looks like a Leica/scanner .pts file (a point count on "
-                                     f"line {first_line}, then x y z intensity [r g b]); it has no "
-                                     f"normals. Export x y z nx ny nz instead, or {ESTIMATE_HINT}.",
-                                     line=first_line)
-            raise InputFileError(p, f"has {len(tokens)} numbers but line {first_line} has "
-                                 f"{columns}. Every line must have the same columns: "
-                                 "x y z nx ny nz.", line=number)
+def _tokens(line: str) -> list[str]:
+    return line.split("#", 1)[0].split()
 
 
-def _column_error(p: Path, columns: int, line: int):
+def _check_line(p: Path, number: int, tokens: list[str], columns: int | None,
+                first_line: int | None) -> None:
+    """Raise the error for one bad text line (a non-number, or a wrong column count)."""
+    for col, token in enumerate(tokens, start=1):
+        if not _NUMBER.match(token):
+            raise InputFileError(p, f"'{token[:40]}' (column {col}) is not a number. Each line "
+                                 "must hold only numbers: x y z nx ny nz.", line=number)
+    if columns is not None and len(tokens) != columns:
+        if columns == 1 and len(tokens) in (4, 7):
+            raise InputFileError(p, "looks like a Leica/scanner .pts file (a point count on "
+                                 f"line {first_line}, then x y z intensity [r g b]); it has no "
+                                 f"normals. Export x y z nx ny nz instead, or {ESTIMATE_HINT}.",
+                                 line=first_line)
+        raise InputFileError(p, f"has {len(tokens)} numbers but line {first_line} has "
+                             f"{columns}. Every line must have the same columns: "
+                             "x y z nx ny nz.", line=number)
+
+
+def _column_error(p: Path, columns: int, line: int, require_normals: bool):
     if columns == 1:
         return InputFileError(p, "holds one number per line; expected 6 per line: "
                               "x y z nx ny nz.", line=line)
@@ -175,56 +238,214 @@ def _column_error(p: Path, columns: int, line: int):
         return MissingNormalsError(p, "has 3 numbers per line (x y z): no normals. This method "
                                    f"needs oriented normals: {ESTIMATE_HINT}.", line=line)
     if columns in (4, 7):
-        return InputFileError(p, f"has {columns} numbers per line; that looks like scanner data "
-                              "(x y z intensity [r g b]) without normals. Expected 6: "
-                              f"x y z nx ny nz, or {ESTIMATE_HINT}.", line=line)
+        if not require_normals:  # cannot happen: read as x y z; kept for a clear message
+            return InputFileError(p, f"has {columns} numbers per line.", line=line)
+        return MissingNormalsError(p, f"has {columns} numbers per line; that looks like scanner "
+                                   "data (x y z intensity [r g b]) without normals. Expected "
+                                   f"6: x y z nx ny nz, or {ESTIMATE_HINT}.", line=line)
     return InputFileError(p, f"has {columns} number(s) per line; expected 6 (x y z nx ny nz) or 3 "
                           "(x y z, no normals).", line=line)
 
 
-def read_points_text(path, require_normals: bool = True) -> PointCloud:
-    """Read a ``.pts`` / ``.xyz`` text file (6 columns, or 3 without normals)."""
-    p = _check_path(path)
-    text = _read_text(p)
-    lines = text.splitlines()
+class _TextChunks:
+    """Whole lines of a text file, a few MB at a time: (first line number, bytes)."""
+
+    def __init__(self, p: Path, fh, size: int, start: int = 0, first_line: int = 1,
+                 chunk: int = CHUNK_BYTES):
+        self.p, self.fh, self.size, self.chunk = p, fh, size, chunk
+        self.pos, self.line = start, first_line
+
+    def __iter__(self):
+        fh = self.fh
+        fh.seek(self.pos)
+        while self.pos < self.size:
+            data = fh.read(min(self.chunk, self.size - self.pos))
+            if not data:
+                break
+            if self.pos + len(data) < self.size and not data.endswith(b"\n"):
+                data += fh.readline(self.size - self.pos - len(data))
+            if b"\0" in data:
+                raise InputFileError(self.p, "looks like a binary file, not text (it holds NUL "
+                                     "bytes). Expected lines of numbers x y z nx ny nz.",
+                                     line=self.line + data[:data.index(b"\0")].count(b"\n"))
+            start_line, start_pos = self.line, self.pos
+            self.pos += len(data)
+            self.line += data.count(b"\n")
+            yield start_line, start_pos, data
+
+
+def _count_lines(fh, size: int, start: int = 0) -> int:
+    fh.seek(start)
+    count, left = 0, size - start
+    while left > 0:
+        data = fh.read(min(CHUNK_BYTES, left))
+        if not data:
+            break
+        count += data.count(b"\n")
+        left -= len(data)
+    return count + 1
+
+
+def _parse_lines(p: Path, data: bytes, first_line: int, columns: int | None) -> np.ndarray:
+    """The numbers of a chunk of whole text lines, one row per data line (blank lines and
+    comments skipped); any problem raises the line-precise error."""
     try:
         with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            data = np.loadtxt(lines, comments="#", ndmin=2, dtype=np.float64)
-    except ValueError as exc:
-        _diagnose_text(p, lines)
-        # loadtxt refused something the line-by-line check accepts (should not happen)
-        raise InputFileError(p, f"cannot be read as lines of numbers ({exc}).") from None
-    if data.size == 0:
-        raise InputFileError(p, "no points found (the file is empty or holds only comments). "
-                             "Expected one point per line: x y z nx ny nz.")
-    columns = data.shape[1]
-    numbers = None
+            warnings.simplefilter("ignore")  # "input contained no data", numpy 1.x deprecations
+            rows = np.loadtxt(io.BytesIO(data), comments="#", ndmin=2, dtype=np.float64,
+                              encoding="latin-1")
+    except ValueError:
+        rows = None
+    if rows is None or (rows.size and columns is not None and rows.shape[1] != columns):
+        _diagnose(p, data, first_line, columns)
+        raise InputFileError(p, "cannot be read as lines of numbers.", line=first_line)
+    return rows
 
-    def line_of(rows):
-        nonlocal numbers
-        if numbers is None:
-            numbers = _line_numbers(lines)
-        return numbers[np.asarray(rows)]
 
-    if columns == 3 and not require_normals:
-        return validate_cloud(data, None, p, line_of, require_normals=False)
-    if columns != 6:
-        raise _column_error(p, columns, int(line_of([0])[0]))
-    return validate_cloud(data[:, :3], data[:, 3:6], p, line_of, require_normals)
+def _diagnose(p: Path, data: bytes, first_line: int, columns: int | None,
+              first_data_line: int | None = None) -> None:
+    text = data.decode("utf-8", errors="replace")
+    for number, line in enumerate(text.splitlines(), start=first_line):
+        tokens = _tokens(line)
+        if not tokens:
+            continue
+        _check_line(p, number, tokens, columns, first_data_line or number)
+        if columns is None:
+            columns, first_data_line = len(tokens), number
+
+
+def _data_line_numbers(p: Path, data: bytes, first_line: int) -> np.ndarray:
+    text = data.decode("utf-8", errors="replace")
+    return np.asarray([n for n, line in enumerate(text.splitlines(), start=first_line)
+                       if _tokens(line)], dtype=np.int64)
+
+
+def read_points_text(path, require_normals: bool = True, progress=None) -> PointCloud:
+    """Read a ``.pts`` / ``.xyz`` text file: 6 columns (x y z nx ny nz), or without normals 3
+    (x y z), or a scanner's 4 or 7 (x y z intensity [r g b], with or without a first line
+    holding the point count), whose positions are read when normals will be estimated."""
+    p, size = _check_path(path)
+    with _open(p) as fh:
+        lines_upper = _count_lines(fh, size)
+        chunks = iter(_TextChunks(p, fh, size))
+        points = normals = None
+        filled = 0
+        columns = first_line = None
+        skip_first_row = False
+        spans = []  # (first row, first line, file offset, bytes): to name lines in messages
+        for start_line, offset, data in chunks:
+            if start_line == 1 and data.startswith(b"\xef\xbb\xbf"):
+                data = b"   " + data[3:]  # a Windows BOM is not a number
+            if columns is None:
+                first = _first_data_lines(data, 2, start_line)
+                if not first:
+                    continue
+                columns, skip_first_row = _text_columns(p, first, require_normals)
+                first_line = first[0][0]
+                if columns == 6 or (columns in (3, 4, 7) and not require_normals):
+                    points = np.empty((lines_upper, 3), dtype=np.float64)
+                    if columns == 6:
+                        normals = np.empty((lines_upper, 3), dtype=np.float64)
+                else:
+                    _diagnose(p, data, start_line, None)  # a bad line comes first
+                    raise _column_error(p, columns, first_line, require_normals)
+            if skip_first_row:
+                # drop the count line from this chunk only; it is not a point
+                cut = _line_start(data, first_line - start_line + 1)
+                data, start_line, offset = data[cut:], first_line + 1, offset + cut
+                skip_first_row = False
+            rows = _parse_lines(p, data, start_line, columns)
+            if not rows.size:
+                continue
+            m = len(rows)
+            spans.append((filled, start_line, offset, len(data)))
+            points[filled:filled + m] = rows[:, :3]
+            if normals is not None:
+                normals[filled:filled + m] = rows[:, 3:6]
+            filled += m
+            if progress is not None:
+                progress.update("reading", offset / max(size, 1))
+
+        if points is None or filled == 0:
+            raise InputFileError(p, "no points found (the file is empty or holds only "
+                                 "comments). Expected one point per line: x y z nx ny nz.")
+
+        def line_of(rows_wanted):
+            rows_wanted = np.asarray(rows_wanted)
+            out = np.empty(len(rows_wanted), dtype=np.int64)
+            starts = np.asarray([s[0] for s in spans])
+            which = np.searchsorted(starts, rows_wanted, side="right") - 1
+            for span in np.unique(which):
+                row0, line0, off, length = spans[span]
+                fh.seek(off)
+                numbers = _data_line_numbers(p, fh.read(length), line0)
+                mask = which == span
+                out[mask] = numbers[rows_wanted[mask] - row0]
+            return out
+
+        points = _shrink(points, filled)
+        normals = None if normals is None else _shrink(normals, filled)
+        return validate_cloud(points, normals, p, line_of, require_normals=require_normals,
+                              own=True)
+
+
+def _shrink(array: np.ndarray, n: int) -> np.ndarray:
+    """The first ``n`` rows; a copy when most of the buffer would be wasted."""
+    return array[:n].copy() if n < 0.9 * len(array) else array[:n]
+
+
+def _text_columns(p: Path, first: list, require_normals: bool) -> tuple[int, bool]:
+    """(columns, whether the first data line is a point count) from the first two data lines
+    of a text file; raises for a bad first line or a Leica file that needs normals."""
+    (line1, tokens1), rest = first[0], first[1:]
+    _check_line(p, line1, tokens1, None, None)
+    if len(tokens1) == 1 and rest:
+        line2, tokens2 = rest[0]
+        _check_line(p, line2, tokens2, None, None)
+        if len(tokens2) in (4, 7) and not require_normals:
+            return len(tokens2), True  # a Leica .pts: the count, then x y z intensity [r g b]
+        _check_line(p, line2, tokens2, 1, line1)  # the Leica message, or mixed columns
+    return len(tokens1), False
+
+
+def _first_data_lines(data: bytes, count: int, first_line: int = 1
+                      ) -> list[tuple[int, list[str]]]:
+    """Up to ``count`` (line number, tokens) of the data lines of a chunk starting at line
+    ``first_line``."""
+    found = []
+    for number, line in enumerate(data.decode("utf-8", errors="replace").splitlines(),
+                                  start=first_line):
+        tokens = _tokens(line)
+        if tokens:
+            found.append((number, tokens))
+            if len(found) == count:
+                break
+    return found
+
+
+def _line_start(data: bytes, line: int) -> int:
+    """Byte offset where the ``line``-th line (1-based) after the first of ``data`` begins."""
+    pos = 0
+    for _ in range(line):
+        nl = data.find(b"\n", pos)
+        if nl < 0:
+            return len(data)
+        pos = nl + 1
+    return pos
 
 
 def write_points_text(path, points: np.ndarray, normals: np.ndarray | None) -> None:
-    """Write ``x y z nx ny nz`` lines (or ``x y z`` when normals is None); 9 significant digits."""
+    """Write ``x y z nx ny nz`` lines (or ``x y z`` when normals is None); positions with 17
+    significant digits (float64 exactly), normals with 9."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    data = points if normals is None else np.hstack([points, np.asarray(normals).reshape(-1, 3)])
-    fmt = " ".join(["%.9g"] * data.shape[1])
-    tmp = Path(str(path) + ".part")
-    with open(tmp, "w", newline="\n") as fh:
+    with _atomic(path, "w", newline="\n") as fh:
         fh.write("# " + ("x y z nx ny nz" if normals is not None else "x y z") +
                  " (written by blender_sdf_recon)\n")
-        np.savetxt(fh, data, fmt=fmt)
-    os.replace(tmp, path)
+        if normals is None:
+            np.savetxt(fh, points, fmt="%.17g")
+        else:
+            data = np.hstack([points, np.asarray(normals, dtype=np.float64).reshape(-1, 3)])
+            np.savetxt(fh, data, fmt=["%.17g"] * 3 + ["%.9g"] * 3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -236,6 +457,9 @@ _PLY_TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
+_INT_TYPES = {"i1", "u1", "i2", "u2", "i4", "u4"}
+#: the most properties one PLY element may declare (real files have a handful)
+_MAX_PROPERTIES = 256
 
 
 @dataclass
@@ -243,19 +467,32 @@ class _PlyElement:
     name: str
     count: int
     properties: list  # (name, dtype) or (name, ("list", count_dtype, item_dtype))
+    line: int = 0
+
+    @property
+    def has_lists(self) -> bool:
+        return any(isinstance(t, tuple) for _, t in self.properties)
 
 
-def _parse_ply_header(p: Path, fh):
-    magic = fh.readline()
+@dataclass
+class _PlyHeader:
+    format: str
+    elements: list
+    body_start: int
+    header_lines: int
+
+
+def _parse_ply_header(p: Path, fh, size: int) -> _PlyHeader:
+    magic = fh.readline(16)
     if magic.strip() != b"ply":
         raise InputFileError(p, "is not a PLY file (it must start with the line 'ply').", line=1)
     fmt = None
     elements: list[_PlyElement] = []
     number = 1
     while True:
-        raw = fh.readline()
+        raw = fh.readline(4096)
         number += 1
-        if not raw:
+        if not raw or fh.tell() > min(size, 1 << 20):
             raise InputFileError(p, "the PLY header has no 'end_header' line; the file is "
                                  "truncated or not a PLY file.")
         text_line = raw.decode("ascii", errors="replace").strip()
@@ -267,132 +504,282 @@ def _parse_ply_header(p: Path, fh):
         if words[0] == "format":
             fmt = words[1] if len(words) > 1 else ""
             if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-                raise InputFileError(p, f"unknown PLY format '{fmt}'.", line=number)
+                raise InputFileError(p, f"unknown PLY format '{fmt[:40]}'.", line=number)
         elif words[0] == "element" and len(words) == 3:
             try:
-                elements.append(_PlyElement(words[1], int(words[2]), []))
+                count = int(words[2])
             except ValueError:
-                raise InputFileError(p, f"bad PLY element line '{text_line}'.",
-                                     line=number) from None
+                raise InputFileError(p, f"bad PLY element line '{text_line[:80]}': the count "
+                                     "must be a whole number.", line=number) from None
+            if count < 0:
+                raise InputFileError(p, f"the PLY header gives element '{words[1]}' a negative "
+                                     f"count ({count}).", line=number)
+            if any(e.name == words[1] for e in elements):
+                raise InputFileError(p, f"the PLY header declares element '{words[1]}' twice.",
+                                     line=number)
+            elements.append(_PlyElement(words[1], count, [], number))
         elif words[0] == "property" and elements:
             try:
                 if words[1] == "list":
-                    elements[-1].properties.append(
-                        (words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])))
+                    item = (words[4], ("list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+                    if item[1][1] not in _INT_TYPES or item[1][2] not in _INT_TYPES:
+                        raise KeyError(words[2])
                 else:
-                    elements[-1].properties.append((words[2], _PLY_TYPES[words[1]]))
+                    if len(words) != 3:
+                        raise IndexError
+                    item = (words[2], _PLY_TYPES[words[1]])
             except (KeyError, IndexError):
-                raise InputFileError(p, f"cannot read PLY property '{text_line}'.",
+                raise InputFileError(p, f"cannot read PLY property '{text_line[:80]}'.",
                                      line=number) from None
+            props = elements[-1].properties
+            if any(name == item[0] for name, _ in props) or len(props) >= _MAX_PROPERTIES:
+                raise InputFileError(p, f"PLY property '{item[0]}' repeats, or element "
+                                     f"'{elements[-1].name}' has too many properties.",
+                                     line=number)
+            props.append(item)
         else:
-            raise InputFileError(p, f"unexpected PLY header line '{text_line}'.", line=number)
+            raise InputFileError(p, f"unexpected PLY header line '{text_line[:80]}'.",
+                                 line=number)
     if fmt is None:
         raise InputFileError(p, "the PLY header has no 'format' line.")
-    return fmt, elements
+    if not elements:
+        raise InputFileError(p, "the PLY header declares no elements (no 'element vertex N').")
+    body_start = fh.tell()
+    for el in elements:
+        if not el.properties and el.count:
+            raise InputFileError(p, f"PLY element '{el.name}' has {el.count} records but no "
+                                 "properties.", line=el.line)
+    return _PlyHeader(fmt, elements, body_start, number)
 
 
-class _PlyData(dict):
-    """{element name: {property: array}} plus where the data sits in the file."""
-
-    format: str = "ascii"
-    header_lines: int = 0
-    first_element: str = ""
+def _fixed_dtype(el: _PlyElement, endian: str) -> np.dtype:
+    return np.dtype([(name, endian + t) for name, t in el.properties])
 
 
-def _read_ply(p: Path):
-    """Return {element name: {property: array}}; face lists as an (F, k) array or list."""
-    with open(p, "rb") as fh:
-        fmt, elements = _parse_ply_header(p, fh)
-        body_start = fh.tell()
-        fh.seek(0)
-        header_lines = fh.read(body_start).count(b"\n")
-        body = fh.read()
-    out = _PlyData()
-    out.format, out.header_lines = fmt, header_lines
-    out.first_element = elements[0].name if elements else ""
-    if fmt == "ascii":
-        tokens = body.split()
-        pos = 0
-        for el in elements:
-            cols = {}
-            if all(not isinstance(t, tuple) for _, t in el.properties):
-                n = len(el.properties)
-                need = el.count * n
-                if pos + need > len(tokens):
-                    raise InputFileError(p, f"the '{el.name}' data is truncated: expected "
-                                         f"{el.count} rows of {n} values.")
-                try:
-                    arr = np.array(tokens[pos:pos + need], dtype=np.float64).reshape(el.count, n)
-                except ValueError:
-                    raise InputFileError(p, f"non-numeric value in the '{el.name}' data.") from None
-                pos += need
-                for i, (name, _) in enumerate(el.properties):
-                    cols[name] = arr[:, i]
-            else:
-                rows = {name: [] for name, _ in el.properties}
-                try:
-                    for _ in range(el.count):
-                        for name, t in el.properties:
-                            if isinstance(t, tuple):
-                                k = int(tokens[pos])
-                                rows[name].append([int(v) for v in tokens[pos + 1:pos + 1 + k]])
-                                pos += 1 + k
-                            else:
-                                rows[name].append(float(tokens[pos]))
-                                pos += 1
-                except (IndexError, ValueError):
-                    raise InputFileError(p, f"the '{el.name}' data is truncated or not "
-                                         "numeric.") from None
-                cols = rows
-            out[el.name] = cols
+def _too_many(p: Path, el: _PlyElement, most: int, what: str):
+    return InputFileError(p, f"the PLY header says {el.count:,} '{el.name}' records, but the "
+                          f"file holds at most {most:,} ({what}); the count is wrong or the file "
+                          "is truncated.", line=el.line)
+
+
+class _PlyReader:
+    """The elements of one PLY file, in order, each read only as far as it is needed."""
+
+    def __init__(self, p: Path, progress=None):
+        self.p = p
+        self.progress = progress
+        self.path, self.size = _check_path(p)
+
+    def read(self, want: dict[str, tuple]) -> dict:
+        """``want``: {element: properties to keep ('*' for all)}; returns {element: {property:
+        array}} for the wanted elements (lists as (F, k) arrays when every record has the same
+        length, else a list of arrays)."""
+        p = self.p
+        out = {}
+        with _open(p) as fh:
+            header = _parse_ply_header(p, fh, self.size)
+            self.header = header
+            pos = header.body_start
+            line = header.header_lines + 1
+            last = max((i for i, el in enumerate(header.elements) if el.name in want),
+                       default=-1)
+            for el in header.elements[:last + 1]:
+                keep = want.get(el.name)
+                if header.format == "ascii":
+                    cols, pos, line = self._ascii(fh, el, pos, line, keep)
+                else:
+                    cols, pos = self._binary(fh, el, pos, header.format, keep)
+                if keep is not None:
+                    out[el.name] = cols
+            if last == len(header.elements) - 1 and pos < self.size:
+                fh.seek(pos)
+                extra = fh.read(min(self.size - pos, 1 << 16))
+                if header.format != "ascii" or extra.strip():
+                    raise InputFileError(p, f"{self.size - pos:,} bytes follow the last PLY "
+                                         "element; the header's counts do not match the data "
+                                         f"(element '{header.elements[-1].name}' says "
+                                         f"{header.elements[-1].count:,}).",
+                                         line=header.elements[-1].line)
         return out
 
-    endian = "<" if fmt == "binary_little_endian" else ">"
-    pos = 0
-    for el in elements:
-        if all(not isinstance(t, tuple) for _, t in el.properties):
-            dtype = np.dtype([(name, endian + t) for name, t in el.properties])
-            need = dtype.itemsize * el.count
-            if pos + need > len(body):
-                raise InputFileError(p, f"the '{el.name}' data is truncated: expected {el.count} "
-                                     f"records of {dtype.itemsize} bytes.")
-            arr = np.frombuffer(body, dtype=dtype, count=el.count, offset=pos)
-            pos += need
-            out[el.name] = {name: arr[name].astype(np.float64) for name, _ in el.properties}
-            continue
-        # an element with a list property: try the all-triangles fast path first
-        if len(el.properties) == 1:
+    # -- binary ------------------------------------------------------------------------------
+    def _binary(self, fh, el: _PlyElement, pos: int, fmt: str, keep):
+        p, endian = self.p, "<" if fmt == "binary_little_endian" else ">"
+        left = self.size - pos
+        if not el.has_lists:
+            dtype = _fixed_dtype(el, endian)
+            if el.count * dtype.itemsize > left:
+                raise _too_many(p, el, left // max(dtype.itemsize, 1),
+                                f"{dtype.itemsize}-byte records in {left:,} bytes")
+            end = pos + el.count * dtype.itemsize
+            if keep is None:  # not wanted: its size is known, skip it
+                return {}, end
+            names = [n for n, _ in el.properties if keep == "*" or n in keep]
+            cols = {name: np.empty(el.count, dtype=np.float64) for name in names}
+            fh.seek(pos)
+            done = 0
+            while done < el.count:
+                n = min(CHUNK_RECORDS, el.count - done)
+                block = np.fromfile(fh, dtype=dtype, count=n)
+                if len(block) != n:
+                    raise InputFileError(p, f"the '{el.name}' data is truncated.")
+                with np.errstate(invalid="ignore", over="ignore"):
+                    for name in names:
+                        cols[name][done:done + n] = block[name]
+                done += n
+                self._check()
+            return cols, end
+        return self._binary_lists(fh, el, pos, endian, keep)
+
+    def _binary_lists(self, fh, el, pos, endian, keep):
+        p = self.p
+        fh.seek(pos)
+        left = self.size - pos
+        cols = {name: [] for name, _ in el.properties}
+        single = len(el.properties) == 1
+        if single:  # the usual face element: try "every face has the same k" in one go
             name, (_, cdt, idt) = el.properties[0]
             cdt, idt = np.dtype(endian + cdt), np.dtype(endian + idt)
-            if el.count and pos + cdt.itemsize <= len(body):
-                k = int(np.frombuffer(body, dtype=cdt, count=1, offset=pos)[0])
-                rec = np.dtype([("n", cdt), ("v", idt, (k,))])
-                need = rec.itemsize * el.count
-                if k >= 3 and pos + need <= len(body):
-                    arr = np.frombuffer(body, dtype=rec, count=el.count, offset=pos)
-                    if (arr["n"] == k).all():
-                        out[el.name] = {name: arr["v"].astype(np.int64)}
-                        pos += need
-                        continue
+            if el.count * cdt.itemsize > left:
+                raise _too_many(p, el, left // cdt.itemsize, "each needs a count")
+            if el.count:
+                k = int(np.frombuffer(fh.read(cdt.itemsize), dtype=cdt)[0])
+                fh.seek(pos)
+                if 0 <= k and el.count * (cdt.itemsize + k * idt.itemsize) <= left:
+                    rec = np.dtype([("n", cdt), ("v", idt, (k,))])
+                    arr = np.fromfile(fh, dtype=rec, count=el.count)
+                    if len(arr) == el.count and (arr["n"] == k).all():
+                        return {name: arr["v"].astype(np.int64)}, pos + el.count * rec.itemsize
+                    fh.seek(pos)
+        # general: record by record, every list length checked against the bytes left
+        body = fh.read(left)  # bounded by the file's size
+        at = 0
+        for index in range(el.count):
+            for name, t in el.properties:
+                if isinstance(t, tuple):
+                    cdt, idt = np.dtype(endian + t[1]), np.dtype(endian + t[2])
+                    if at + cdt.itemsize > len(body):
+                        raise InputFileError(p, f"the '{el.name}' data is truncated (record "
+                                             f"{index + 1} of {el.count:,}).")
+                    k = int(np.frombuffer(body, dtype=cdt, count=1, offset=at)[0])
+                    at += cdt.itemsize
+                    if k < 0 or at + k * idt.itemsize > len(body):
+                        raise InputFileError(p, f"'{el.name}' record {index + 1} has a list of "
+                                             f"{k:,} values, more than the file holds (or a "
+                                             "negative count).")
+                    cols[name].append(np.frombuffer(body, dtype=idt, count=k, offset=at)
+                                      .astype(np.int64))
+                    at += idt.itemsize * k
+                else:
+                    dt = np.dtype(endian + t)
+                    if at + dt.itemsize > len(body):
+                        raise InputFileError(p, f"the '{el.name}' data is truncated.")
+                    cols[name].append(float(np.frombuffer(body, dtype=dt, count=1,
+                                                          offset=at)[0]))
+                    at += dt.itemsize
+            if index % 65536 == 0:
+                self._check()
+        return _lists_to_arrays(cols), pos + at
+
+    # -- ascii -------------------------------------------------------------------------------
+    def _ascii(self, fh, el: _PlyElement, pos: int, line: int, keep):
+        """One record per line (every PLY writer does this); lines counted, never guessed."""
+        p = self.p
+        if el.count > self.size - pos:
+            raise _too_many(p, el, self.size - pos, "one line each")
+        n_props = len(el.properties)
+        fixed = not el.has_lists
         cols = {name: [] for name, _ in el.properties}
+        got = 0
+        fh.seek(pos)
+        for start_line, offset, data in _TextChunks(p, fh, self.size, pos, line):
+            if got == el.count:
+                break
+            data = data[:_line_start(data, el.count - got)]
+            lines_here = data.count(b"\n") + (0 if data.endswith(b"\n") or not data else 1)
+            if fixed:
+                rows = self._ascii_rows(data, start_line, n_props, el)
+                for i, (name, _) in enumerate(el.properties):
+                    cols[name].append(rows[:, i])
+            else:
+                self._ascii_lists(data, start_line, el, cols)
+            got += lines_here
+            pos, line = offset + len(data), start_line + lines_here
+            self._check()
+        if got < el.count:
+            raise InputFileError(p, f"the '{el.name}' data is truncated: the header says "
+                                 f"{el.count:,} records, the file has {got:,}.")
+        if fixed:
+            cols = {name: (np.concatenate(parts) if parts else np.empty(0))
+                    for name, parts in cols.items()}
+        else:
+            cols = _lists_to_arrays(cols)
+        return cols, pos, line
+
+    def _ascii_rows(self, data, first_line, n_props, el):
         try:
-            for _ in range(el.count):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                rows = np.loadtxt(io.BytesIO(data), ndmin=2, dtype=np.float64,
+                                  encoding="latin-1", comments=None)
+        except ValueError:
+            rows = None
+        if rows is None or rows.shape[0] != data.count(b"\n") + (not data.endswith(b"\n")) or \
+                (rows.size and rows.shape[1] != n_props):
+            text = data.decode("utf-8", errors="replace").splitlines()
+            for number, text_line in enumerate(text, start=first_line):
+                tokens = text_line.split()
+                for col, token in enumerate(tokens, start=1):
+                    if not _NUMBER.match(token):
+                        raise InputFileError(self.p, f"'{token[:40]}' (column {col}) is not a "
+                                             "number.", line=number)
+                if len(tokens) != n_props:
+                    raise InputFileError(self.p, f"has {len(tokens)} values; the PLY element "
+                                         f"'{el.name}' has {n_props} properties per record.",
+                                         line=number)
+            raise InputFileError(self.p, f"the '{el.name}' data cannot be read.",
+                                 line=first_line)
+        return rows.reshape(-1, n_props)
+
+    def _ascii_lists(self, data, first_line, el, cols):
+        text = data.decode("utf-8", errors="replace").splitlines()
+        for number, text_line in enumerate(text, start=first_line):
+            tokens = text_line.split()
+            at = 0
+            try:
                 for name, t in el.properties:
                     if isinstance(t, tuple):
-                        cdt, idt = np.dtype(endian + t[1]), np.dtype(endian + t[2])
-                        k = int(np.frombuffer(body, dtype=cdt, count=1, offset=pos)[0])
-                        pos += cdt.itemsize
-                        cols[name].append(np.frombuffer(body, dtype=idt, count=k,
-                                                        offset=pos).astype(np.int64))
-                        pos += idt.itemsize * k
+                        k = int(tokens[at])
+                        if k < 0 or at + 1 + k > len(tokens):
+                            raise InputFileError(self.p, f"the list of '{el.name}' says {k} "
+                                                 f"values but the line holds "
+                                                 f"{len(tokens) - at - 1}.", line=number)
+                        cols[name].append(np.array([int(v) for v in tokens[at + 1:at + 1 + k]],
+                                                   dtype=np.int64))
+                        at += 1 + k
                     else:
-                        dt = np.dtype(endian + t)
-                        cols[name].append(float(np.frombuffer(body, dtype=dt, count=1,
-                                                              offset=pos)[0]))
-                        pos += dt.itemsize
-        except ValueError:
-            raise InputFileError(p, f"the '{el.name}' data is truncated.") from None
-        out[el.name] = cols
+                        cols[name].append(float(tokens[at]))
+                        at += 1
+            except (IndexError, ValueError, OverflowError):
+                raise InputFileError(self.p, f"the '{el.name}' record is truncated or not "
+                                     "a number that fits.", line=number) from None
+            if at != len(tokens):
+                raise InputFileError(self.p, f"has {len(tokens) - at} more value(s) than the "
+                                     f"'{el.name}' element declares.", line=number)
+
+    def _check(self):
+        if self.progress is not None:
+            self.progress.check()
+
+
+def _lists_to_arrays(cols: dict) -> dict:
+    out = {}
+    for name, values in cols.items():
+        if values and isinstance(values[0], np.ndarray):
+            lengths = {len(v) for v in values}
+            out[name] = np.stack(values) if len(lengths) == 1 else values
+        else:
+            out[name] = np.asarray(values, dtype=np.float64)
     return out
 
 
@@ -400,13 +787,16 @@ def _ply_vertices(p: Path, data: dict):
     vert = data.get("vertex")
     if vert is None or not all(k in vert for k in "xyz"):
         raise InputFileError(p, "the PLY file has no 'vertex' element with x, y and z.")
-    pts = np.column_stack([np.asarray(vert[k], dtype=np.float64) for k in "xyz"])
+    pts = np.column_stack([np.asarray(vert.pop(k), dtype=np.float64) for k in "xyz"])
     normals = None
     for names in (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z")):
         if all(k in vert for k in names):
-            normals = np.column_stack([np.asarray(vert[k], dtype=np.float64) for k in names])
+            normals = np.column_stack([np.asarray(vert.pop(k), dtype=np.float64) for k in names])
             break
     return pts, normals
+
+
+_VERTEX_PROPS = ("x", "y", "z", "nx", "ny", "nz", "normal_x", "normal_y", "normal_z")
 
 
 def _triangulate(polys) -> np.ndarray:
@@ -414,9 +804,11 @@ def _triangulate(polys) -> np.ndarray:
     if isinstance(polys, np.ndarray):
         if polys.ndim == 2 and polys.shape[1] == 3:
             return polys
-        if polys.ndim == 2:
+        if polys.ndim == 2 and polys.shape[1] >= 3:
             k = polys.shape[1]
             return np.concatenate([polys[:, [0, i, i + 1]] for i in range(1, k - 1)])
+        if polys.ndim == 2:
+            return np.empty((0, 3), dtype=np.int64)
     tris = []
     for poly in polys:
         poly = list(poly)
@@ -425,53 +817,61 @@ def _triangulate(polys) -> np.ndarray:
     return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
 
 
-def read_points_ply(path, require_normals: bool = True) -> PointCloud:
+def read_points_ply(path, require_normals: bool = True, progress=None) -> PointCloud:
     """Vertices of a PLY file (ASCII or binary) as a point cloud; faces and extras ignored."""
-    p = _check_path(path)
-    data = _read_ply(p)
+    reader = _PlyReader(Path(path), progress)
+    data = reader.read({"vertex": _VERTEX_PROPS})
+    p = reader.path
     pts, normals = _ply_vertices(p, data)
     if normals is None and require_normals:
         raise MissingNormalsError(p, "the PLY vertices have no normals (nx ny nz). This method "
                                   f"needs oriented normals: {ESTIMATE_HINT}.")
-    if data.format == "ascii" and data.first_element == "vertex":
+    header = reader.header
+    if header.format == "ascii" and header.elements[0].name == "vertex":
         # one vertex per text line right after the header: name the file's real line
-        offset = data.header_lines + 1
+        offset = header.header_lines + 1
         return validate_cloud(pts, normals, p, line_of=lambda rows: np.asarray(rows) + offset,
-                              require_normals=require_normals)
+                              require_normals=require_normals, own=True)
     return validate_cloud(pts, normals, p, line_of=lambda rows: np.asarray(rows) + 1,
-                          require_normals=require_normals, unit="vertex")
+                          require_normals=require_normals, unit="vertex", own=True)
 
 
-def read_points(path, require_normals: bool = True) -> PointCloud:
+def read_points(path, require_normals: bool = True, progress=None) -> PointCloud:
     """Read a point cloud from ``.pts``, ``.xyz``, ``.txt`` or ``.ply``."""
     suffix = Path(path).suffix.lower()
     if suffix == ".ply":
-        return read_points_ply(path, require_normals)
+        return read_points_ply(path, require_normals, progress)
     if suffix in (".pts", ".xyz", ".txt"):
-        return read_points_text(path, require_normals)
+        return read_points_text(path, require_normals, progress)
     raise InputFileError(path, f"unsupported file type '{suffix}'. Use .pts, .xyz or .ply.")
 
 
 def write_points_ply(path, points: np.ndarray, normals: np.ndarray | None = None,
                      binary: bool = True) -> None:
-    """Write a PLY point cloud (vertices only; with nx ny nz when normals are given)."""
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    data = points if normals is None else np.hstack(
-        [points, np.asarray(normals, dtype=np.float32).reshape(-1, 3)])
-    props = ["x", "y", "z"] + ([] if normals is None else ["nx", "ny", "nz"])
+    """Write a PLY point cloud: positions as ``double`` (exact), normals as ``float``."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+    if normals is not None:
+        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+    rec = np.empty(len(points), dtype=np.dtype(fields).newbyteorder("="))
+    for i, axis in enumerate("xyz"):
+        rec[axis] = points[:, i]
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+        for i, axis in enumerate(("nx", "ny", "nz")):
+            rec[axis] = normals[:, i]
     fmt = f"binary_{sys.byteorder}_endian" if binary else "ascii"
     header = ["ply", f"format {fmt} 1.0", "comment written by blender_sdf_recon",
-              f"element vertex {len(points)}"] + [f"property float {p}" for p in props] + \
-        ["end_header"]
-    p = Path(path)
-    tmp = p.with_name(p.name + ".part")
-    with open(tmp, "wb") as fh:
+              f"element vertex {len(points)}"]
+    header += [f"property {'double' if t == 'f8' else 'float'} {n}" for n, t in fields]
+    header += ["end_header"]
+    with _atomic(path) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         if binary:
-            fh.write(np.ascontiguousarray(data).tobytes())
+            fh.write(rec.tobytes())
         else:
-            np.savetxt(fh, data, fmt="%.9g")
-    os.replace(tmp, p)
+            np.savetxt(fh, np.column_stack([rec[n] for n, _ in fields]),
+                       fmt=["%.17g"] * 3 + ["%.9g"] * (len(fields) - 3))
 
 
 def write_points(path, points: np.ndarray, normals: np.ndarray | None) -> None:
@@ -486,12 +886,13 @@ def write_points(path, points: np.ndarray, normals: np.ndarray | None) -> None:
 # meshes
 
 
-def read_mesh(path) -> Mesh:
+def read_mesh(path, progress=None) -> Mesh:
     """Read a triangle mesh from ``.ply`` or ``.obj`` (polygons are fan-triangulated)."""
-    p = _check_path(path)
+    p, _ = _check_path(path)
     suffix = p.suffix.lower()
     if suffix == ".ply":
-        data = _read_ply(p)
+        reader = _PlyReader(p, progress)
+        data = reader.read({"vertex": ("x", "y", "z"), "face": "*"})
         verts, _ = _ply_vertices(p, data)
         face = data.get("face", {})
         polys = face.get("vertex_indices", face.get("vertex_index"))
@@ -503,67 +904,81 @@ def read_mesh(path) -> Mesh:
         verts, faces = _read_obj(p)
     else:
         raise InputFileError(p, f"unsupported mesh type '{suffix}'. Use .ply or .obj.")
+    if not np.isfinite(verts).all():
+        raise InputFileError(p, "a vertex has a NaN or infinite coordinate.")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(verts)):
         raise InputFileError(p, "a face refers to a vertex that does not exist.")
     return Mesh(verts, faces)
 
 
 def _read_obj(p: Path):
+    _, size = _check_path(p)
     verts, polys = [], []
-    for number, line in enumerate(_read_text(p).splitlines(), start=1):
-        words = line.split("#", 1)[0].split()
-        if not words:
-            continue
-        try:
-            if words[0] == "v":
-                if len(words) < 4:
-                    raise ValueError
-                verts.append([float(w) for w in words[1:4]])
-            elif words[0] == "f":
-                idx = [int(w.split("/")[0]) for w in words[1:]]
-                polys.append([i - 1 if i > 0 else len(verts) + i for i in idx])
-        except ValueError:
-            raise InputFileError(p, f"cannot read '{line.strip()}'.", line=number) from None
+    with _open(p) as fh:
+        for start_line, _, data in _TextChunks(p, fh, size):
+            text = data.decode("utf-8", errors="replace")
+            for number, line in enumerate(text.splitlines(), start=start_line):
+                words = line.split("#", 1)[0].split()
+                if not words:
+                    continue
+                try:
+                    if words[0] == "v":
+                        if len(words) < 4:
+                            raise ValueError
+                        verts.append([float(w) for w in words[1:4]])
+                    elif words[0] == "f":
+                        if len(words) < 4:
+                            raise ValueError
+                        idx = [int(w.split("/")[0]) for w in words[1:]]
+                        polys.append([i - 1 if i > 0 else len(verts) + i for i in idx])
+                except ValueError:
+                    raise InputFileError(p, f"cannot read '{line.strip()[:80]}'.",
+                                         line=number) from None
     if not polys:
         raise InputFileError(p, "the OBJ file has no faces.")
+    if any(not -(2**62) < i < 2**62 for poly in polys for i in poly):
+        raise InputFileError(p, "a face refers to a vertex that does not exist.")
     return np.asarray(verts, dtype=np.float64).reshape(-1, 3), _triangulate(polys)
 
 
 def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None) -> None:
-    """Write ``.ply`` (binary, native byte order, declared in the header) or ``.obj``.
+    """Write ``.ply`` (binary, native byte order, vertex positions as ``double`` so that
+    georeferenced coordinates keep every digit) or ``.obj`` (17 significant digits).
 
     The file appears complete or not at all (written to ``.part``, then renamed)."""
     p = Path(path)
     suffix = p.suffix.lower()
-    tmp = p.with_name(p.name + ".part")
+    if suffix not in (".ply", ".obj"):
+        raise InputFileError(p, f"unsupported output type '{suffix}'. Use .ply or .obj.")
     if suffix == ".ply":
-        with open(tmp, "wb") as fh:
+        with _atomic(p) as fh:
+            fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+            if normals is not None:
+                fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
             header = ["ply", f"format binary_{sys.byteorder}_endian 1.0",
                       "comment written by blender_sdf_recon",
-                      f"element vertex {mesh.num_vertices}",
-                      "property float x", "property float y", "property float z"]
-            if normals is not None:
-                header += ["property float nx", "property float ny", "property float nz"]
+                      f"element vertex {mesh.num_vertices}"]
+            header += [f"property {'double' if t == 'f8' else 'float'} {n}" for n, t in fields]
             header += [f"element face {mesh.num_faces}", "property list uchar int vertex_indices",
                        "end_header"]
             fh.write(("\n".join(header) + "\n").encode("ascii"))
-            v = mesh.vertices.astype(np.float32)
+            v = np.empty(mesh.num_vertices, dtype=np.dtype(fields).newbyteorder("="))
+            for i, axis in enumerate("xyz"):
+                v[axis] = mesh.vertices[:, i]
             if normals is not None:
-                v = np.hstack([v, np.asarray(normals, dtype=np.float32)])
-            fh.write(np.ascontiguousarray(v).tobytes())
+                for i, axis in enumerate(("nx", "ny", "nz")):
+                    v[axis] = np.asarray(normals)[:, i]
+            fh.write(v.tobytes())
             rec = np.empty(mesh.num_faces, dtype=[("n", "u1"), ("v", "i4", (3,))])
             rec["n"] = 3
             rec["v"] = mesh.faces
             fh.write(rec.tobytes())
-    elif suffix == ".obj":
-        with open(tmp, "w", newline="\n") as fh:
+    else:
+        with _atomic(p, "w", newline="\n") as fh:
             fh.write("# written by blender_sdf_recon\n")
-            np.savetxt(fh, mesh.vertices, fmt="v %.9g %.9g %.9g")
+            np.savetxt(fh, mesh.vertices, fmt="v %.17g %.17g %.17g")
             if normals is not None:
                 np.savetxt(fh, normals, fmt="vn %.6g %.6g %.6g")
                 np.savetxt(fh, np.repeat(mesh.faces + 1, 2, axis=1), fmt="f %d//%d %d//%d %d//%d")
             else:
                 np.savetxt(fh, mesh.faces + 1, fmt="f %d %d %d")
-    else:
-        raise InputFileError(p, f"unsupported output type '{suffix}'. Use .ply or .obj.")
-    os.replace(tmp, p)

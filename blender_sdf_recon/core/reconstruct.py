@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import extract
+from . import clean, extract
 from . import grid as gridmod
 from .errors import NoSurfaceError, SDFReconError
 from .mesh import Mesh
@@ -24,10 +24,12 @@ from .settings import ReconstructionSettings, validate
 
 # rough share of each phase in a run, per method, for one overall progress bar
 PHASES = {
-    "tangent": {"normals": 0.05, "building field": 0.05, "evaluating grid": 0.8, "meshing": 0.1},
-    "poisson": {"normals": 0.05, "solving": 0.35, "evaluating grid": 0.45, "meshing": 0.15},
-    "neural": {"normals": 0.01, "sampling": 0.01, "training": 0.88, "evaluating grid": 0.08,
-               "meshing": 0.02},
+    "tangent": {"cleaning": 0.03, "normals": 0.05, "building field": 0.05,
+                "evaluating grid": 0.77, "meshing": 0.1},
+    "poisson": {"cleaning": 0.03, "normals": 0.05, "solving": 0.35, "evaluating grid": 0.42,
+                "meshing": 0.15},
+    "neural": {"cleaning": 0.01, "normals": 0.01, "sampling": 0.01, "training": 0.87,
+               "evaluating grid": 0.08, "meshing": 0.02},
 }
 
 
@@ -39,8 +41,12 @@ class ReconstructionResult:
     timings: dict = field(default_factory=dict)
     #: counts and facts: evaluations, grid shape, cut-off used, losses...
     stats: dict = field(default_factory=dict)
-    #: the normals actually used (after estimation or repair)
+    #: the points actually used (outliers dropped, duplicates merged), and their normals
+    #: (after estimation or repair), in the input's coordinates
+    points: np.ndarray | None = None
     normals: np.ndarray | None = None
+    #: the local origin the work ran around (``mesh.vertices`` already include it)
+    origin: np.ndarray | None = None
     #: where the trained decoder was saved, if it was
     model_path: str | None = None
     #: the trained decoder (neural method), for saving or re-meshing without a file
@@ -72,6 +78,11 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     ``points`` (N, 3) and ``normals`` (N, 3) (outward; any length > 0; may be ``None`` when
     ``settings.normals == "estimate"``). Raises :class:`SDFReconError` subclasses for input the
     user can fix and :class:`~.errors.Cancelled` when ``progress`` was cancelled.
+
+    The cloud is cleaned first (:func:`.clean.clean`: duplicates merged, outliers dropped when
+    ``settings.remove_outliers``) and every method works around a local origin, so
+    georeferenced coordinates keep their digits; ``result.mesh`` is in the input's coordinates
+    (float64), ``result.points``/``result.normals`` are the cleaned cloud.
     """
     settings = validate(copy.deepcopy(settings) if settings is not None
                         else ReconstructionSettings())
@@ -84,8 +95,20 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     t0 = time.perf_counter()
     need_normals = settings.normals == "given"
     cloud = validate_cloud(points, normals, require_normals=need_normals)
-    points, normals = cloud.points, cloud.normals
+    progress.update("cleaning", 0.0)
+    cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
+    stats["cleaning"] = cleaned.report
+    origin = cleaned.origin
+    points, normals = cleaned.points, cleaned.normals
+    timings["cleaning"] = time.perf_counter() - t0
+    if len(points) == 1:
+        raise NoSurfaceError("all points are at the same position, so there is no surface to "
+                             "reconstruct.")
+    if len(points) < 4:
+        raise NoSurfaceError(f"only {len(points)} distinct point(s) are left after removing "
+                             "outliers and duplicates; at least 4 are needed.")
     check_not_flat(points)
+    t0 = time.perf_counter()
     if settings.normals != "given":
         from . import normals as normals_mod
 
@@ -119,7 +142,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     elif settings.method == "neural":
         from . import neural
 
-        field_fn, info = neural.prepare_field(points, normals, settings, progress)
+        field_fn, info = neural.prepare_field(points, normals, settings, progress,
+                                              origin=origin)
         timings.update(info.pop("timings", {}))
         model_path = info.pop("model_path", None)
         decoder = info.pop("trained")
@@ -150,12 +174,14 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         timings["trim"] = time.perf_counter() - t0
     if mesh.num_faces == 0:
         raise NoSurfaceError("no surface found: nothing is left of the surface.")
+    mesh.vertices += origin  # float64: the offset's digits are kept
     timings["total"] = time.perf_counter() - t_start
     progress.update("meshing", 1.0)
     mesh.info.update({"method": settings.method, "faces": mesh.num_faces,
                       "vertices": mesh.num_vertices})
     return ReconstructionResult(mesh=mesh, settings=settings, timings=timings, stats=stats,
-                                normals=normals, model_path=model_path, decoder=decoder)
+                                points=points + origin, normals=normals, origin=origin,
+                                model_path=model_path, decoder=decoder)
 
 
 def remesh(model, resolution: int = 256, padding: float | None = None, adaptive: bool = True,
@@ -185,6 +211,7 @@ def remesh(model, resolution: int = 256, padding: float | None = None, adaptive:
     t0 = time.perf_counter()
     mesh, xstats = extract.extract_surface(trained.field(progress=progress), grid,
                                            adaptive=settings.adaptive, progress=progress)
+    mesh.vertices += trained.origin  # the decoder works around the origin of its points
     timings = {"load_model": t0 - t_start, "extract": time.perf_counter() - t0 - xstats.seconds_mc,
                "marching_cubes": xstats.seconds_mc}
     timings["total"] = time.perf_counter() - t_start

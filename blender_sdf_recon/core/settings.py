@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field, fields
+
+import numpy as np
 
 from .errors import SDFReconError
 
@@ -259,6 +262,12 @@ class ReconstructionSettings:
                           advanced=True)
     normals: str = spec("given", "Where the normals come from", choices=NORMAL_MODES,
                         label="Normals")
+    remove_outliers: bool = spec(
+        True, "Drop stray points before the grid is sized: points much farther from their "
+        "neighbours than the cloud's typical spacing, and small groups detached from the rest "
+        "outside its bounding box (the count is in the report). Off: every point is kept, and "
+        "a bounding box dominated by a few far points is only warned about",
+        label="Remove Outliers")
     normal_neighbors: int = spec(8, "Neighbours used to estimate or repair normals", min=3,
                                  max=200, label="Normal Neighbours", advanced=True)
     seed: int = spec(0, "Random seed: the same input and seed give the same mesh on the CPU",
@@ -304,25 +313,48 @@ def iter_fields(cls):
         yield f, f.metadata
 
 
+def check_value(name: str, value, default, meta) -> None:
+    """Raise :class:`SDFReconError` unless ``value`` fits a field whose default is
+    ``default``: the same type (a whole number for an int field, true or false for a switch), a
+    finite number (NaN and infinity compare False with every bound, so they are refused by
+    name), within ``min``/``max``, one of the ``choices``."""
+    if meta.get("choices"):
+        ids = [c[0] for c in meta["choices"]]
+        if value not in ids:
+            raise SDFReconError(f"setting '{name}' is {value!r}; choose one of "
+                                f"{', '.join(ids)}.")
+        return
+    if isinstance(default, bool):
+        if not isinstance(value, (bool, np.bool_)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be true or false.")
+        return
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be text.")
+        return
+    if isinstance(default, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a whole number.")
+    elif isinstance(default, float):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                          np.floating)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a number.")
+        if not math.isfinite(value):
+            raise SDFReconError(f"setting '{name}' is {value}; it must be a finite number.")
+    else:
+        return
+    if meta.get("min") is not None and value < meta["min"]:
+        raise SDFReconError(f"setting '{name}' is {value}; it must be at least {meta['min']}.")
+    if meta.get("max") is not None and value > meta["max"]:
+        raise SDFReconError(f"setting '{name}' is {value}; it must be at most {meta['max']}.")
+
+
 def validate(settings: ReconstructionSettings) -> ReconstructionSettings:
-    """Raise :class:`SDFReconError` naming the first setting outside its allowed range."""
+    """Raise :class:`SDFReconError` naming the first setting of the wrong type, not finite, or
+    outside its allowed range."""
     def check(obj, prefix=""):
         for f, meta in iter_fields(type(obj)):
-            value = getattr(obj, f.name)
-            name = prefix + f.name
-            if meta.get("choices"):
-                ids = [c[0] for c in meta["choices"]]
-                if value not in ids:
-                    raise SDFReconError(f"setting '{name}' is '{value}'; choose one of "
-                                        f"{', '.join(ids)}.")
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                continue
-            if meta.get("min") is not None and value < meta["min"]:
-                raise SDFReconError(f"setting '{name}' is {value}; it must be at least "
-                                    f"{meta['min']}.")
-            if meta.get("max") is not None and value > meta["max"]:
-                raise SDFReconError(f"setting '{name}' is {value}; it must be at most "
-                                    f"{meta['max']}.")
+            check_value(prefix + f.name, getattr(obj, f.name), f.default, meta)
     check(settings)
     for group in GROUPS:
         check(getattr(settings, group), group + ".")

@@ -1,0 +1,223 @@
+"""A cloud made fit for a reconstruction: local coordinates, no duplicates, no outliers.
+
+Real scans arrive georeferenced (x ~ 5e5, y ~ 4e6 and beyond), with overlapping passes that put
+every point there twice, and with stray points far from the surface. Each breaks a
+reconstruction silently: float32 vertices lose the offset's digits, a zero mean spacing shrinks
+the tangent cut-off to nothing, one point at 1e7 sizes the grid so that the object falls into a
+few cells. :func:`clean` fixes all three before anything else looks at the points:
+
+* **Local origin.** Everything runs on ``points - origin`` (the centre of the cleaned points'
+  bounding box, float64); results get the origin back at the end, in float64.
+* **Duplicates.** Points closer than :data:`MERGE_FRACTION` of the cloud's (robust) diagonal
+  are merged into one, at their mean, with their summed normal (the first one's where they
+  cancel).
+* **Outliers** (on by default): statistical outlier removal (a point whose mean distance to its
+  :data:`K` nearest neighbours is far above the cloud's typical one, judged with the median and
+  the median absolute deviation so that the outliers cannot hide themselves), and small groups
+  of points detached from the rest and outside its bounding box. With removal off, a bounding
+  box dominated by such points is reported in a warning (``report["warning"]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .neighbors import knn
+
+#: neighbours per point for the outlier statistics and the duplicate search
+K = 8
+#: points closer than this fraction of the typical distance to the K-th neighbour, or of the
+#: robust diagonal (where duplicates fill every neighbour list), are one point
+MERGE_SPACING = 1e-3
+MERGE_FRACTION = 1e-5
+#: a point is an outlier when its mean neighbour distance exceeds this many times the median
+#: one and the median plus SOR_MADS median absolute deviations (both must hold)
+SOR_FACTOR = 5.0
+SOR_MADS = 10.0
+#: detached groups: linked by neighbour edges up to LINK times the typical distance; a group is
+#: dropped when it holds at most DETACHED_FRACTION of the points and lies outside the main
+#: group's bounding box grown by BOX_MARGIN of its diagonal
+LINK = 4.0
+DETACHED_FRACTION = 0.05
+BOX_MARGIN = 0.1
+#: a bounding box this many times the size it has without the detected outliers is "dominated"
+DOMINATED = 2.0
+
+
+@dataclass
+class Cleaned:
+    """The points to reconstruct, in local coordinates (``points + origin`` is the world)."""
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    origin: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    def world(self, local: np.ndarray) -> np.ndarray:
+        return np.asarray(local, dtype=np.float64) + self.origin
+
+
+def robust_diagonal(points: np.ndarray) -> float:
+    """The diagonal of the box between the 1st and 99th percentiles on every axis (what a few
+    stray points cannot inflate), or the full box when that is degenerate."""
+    sample = points[:: max(1, len(points) // 200_000)]
+    lo, hi = np.quantile(sample, [0.01, 0.99], axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    if not diag > 0:
+        diag = float(np.linalg.norm(sample.max(axis=0) - sample.min(axis=0)))
+    return diag
+
+
+def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=None):
+    """Merge points closer than ``eps``: (points, normals, how many were merged away). ``d``,
+    ``idx``: a neighbour query already made on ``points``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(points)
+    if d is None:
+        d, idx = knn(points, K, progress)
+    close = d <= eps
+    if not close.any():
+        return points, normals, 0
+    rows = np.repeat(np.arange(n), close.sum(axis=1))
+    cols = idx[close]
+    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    count, labels = connected_components(graph, directed=False)
+    # number the groups by their first point, so the output keeps the input's order
+    first = np.full(count, n, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(n))
+    order = np.argsort(first)
+    rank = np.empty(count, dtype=np.int64)
+    rank[order] = np.arange(count)
+    labels = rank[labels]
+    first = first[order]
+    sizes = np.bincount(labels, minlength=count).astype(np.float64)
+    merged = np.stack([np.bincount(labels, weights=points[:, a], minlength=count)
+                       for a in range(3)], axis=1) / sizes[:, None]
+    merged_normals = None
+    if normals is not None:
+        total = np.stack([np.bincount(labels, weights=normals[:, a], minlength=count)
+                          for a in range(3)], axis=1)
+        length = np.linalg.norm(total, axis=1)
+        cancel = length < 1e-6 * sizes  # opposite normals on the same spot: keep the first
+        total[cancel] = normals[first[cancel]]
+        length[cancel] = np.linalg.norm(total[cancel], axis=1)
+        merged_normals = total / length[:, None]
+    return merged, merged_normals, n - count
+
+
+def outlier_mask(points, d, idx):
+    """(statistical outliers, detached groups, typical spacing) for ``points`` and their
+    neighbour distances ``d`` / indices ``idx``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(points)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean_d = d.mean(axis=1)
+    finite = np.isfinite(mean_d)
+    typical = float(np.median(mean_d[finite])) if finite.any() else 0.0
+    mad = float(np.median(np.abs(mean_d[finite] - typical))) if finite.any() else 0.0
+    limit = max(SOR_FACTOR * typical, typical + SOR_MADS * 1.4826 * mad)
+    sor = ~(mean_d <= limit)  # NaN and inf distances count as outliers
+    detached = np.zeros(n, dtype=bool)
+    if typical > 0 and n > 2 * K:
+        # the tree reports "no neighbour" as index n (distance inf) for far-out coordinates
+        idx = np.where(idx < n, idx, np.arange(n)[:, None])
+        linked = (d <= LINK * typical) & ~sor[:, None] & ~sor[idx]
+        rows = np.repeat(np.arange(n), linked.sum(axis=1))
+        graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, idx[linked])),
+                           shape=(n, n))
+        count, labels = connected_components(graph, directed=False)
+        if count > 1:
+            sizes = np.bincount(labels[~sor], minlength=count)
+            main = int(np.argmax(sizes))
+            core = (labels == main) & ~sor
+            lo, hi = points[core].min(axis=0), points[core].max(axis=0)
+            margin = BOX_MARGIN * float(np.linalg.norm(hi - lo))
+            lo, hi = lo - margin, hi + margin
+            inside = ((points >= lo) & (points <= hi)).all(axis=1)
+            # a group touching the main box is a part of the object, not an outlier
+            touches = np.bincount(labels[inside], minlength=count) > 0
+            small = sizes <= DETACHED_FRACTION * n
+            drop = small & ~touches
+            drop[main] = False
+            detached = drop[labels] & ~sor
+    return sor, detached, typical
+
+
+def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool = True,
+          progress=None) -> Cleaned:
+    """Local coordinates, duplicates merged, outliers removed (or, with ``remove_outliers``
+    off, a warning when they dominate the bounding box). See the module docstring."""
+    points = np.asarray(points, dtype=np.float64)
+    n_input = len(points)
+    base = np.median(points, axis=0)  # robust: a point at 1e308 cannot move it
+    with np.errstate(over="ignore", invalid="ignore"):
+        local = points - base
+    report = {"input_points": n_input}
+    if n_input <= K:
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        report.update(outliers=0, detached=0, duplicates=0, points=n_input)
+        return Cleaned(local - centre, normals, base + centre, report)
+
+    d, idx = knn(local, K, progress)
+    with np.errstate(invalid="ignore"):
+        kth = float(np.median(d[:, -1][np.isfinite(d[:, -1])]))
+    eps = max(MERGE_FRACTION * robust_diagonal(local), MERGE_SPACING * kth)
+    local, normals, merged = merge_duplicates(local, normals, eps, d, idx, progress)
+    report.update(duplicates=int(merged), merge_distance=eps)
+    if len(local) <= K:  # (nearly) all one point: nothing to judge outliers by
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        report.update(outliers=0, detached=0, points=len(local))
+        return Cleaned(local - centre, normals, base + centre, report)
+    if merged:
+        d, idx = knn(local, K, progress)
+    sor, detached, typical = outlier_mask(local, d, idx)
+    drop = sor | detached
+    if drop.any():
+        keep = ~drop
+        full = _diagonal(local)
+        kept = _diagonal(local[keep]) if keep.sum() >= 2 else 0.0
+        if not remove_outliers:
+            if kept > 0 and full > DOMINATED * kept:
+                report["warning"] = (
+                    f"the bounding box is dominated by {int(drop.sum()):,} point(s) far from "
+                    f"the other {int(keep.sum()):,} (without them it would be "
+                    f"{full / kept:,.3g} times smaller), so most of the grid is empty space "
+                    "and the surface gets few cells. Remove those points, or turn Outlier "
+                    "Removal on (--remove-outliers).")
+            report.update(outliers=0, detached=0, outliers_kept=int(drop.sum()))
+        else:
+            local = local[keep]
+            normals = None if normals is None else normals[keep]
+            report.update(outliers=int(sor.sum()), detached=int(detached.sum()))
+            if kept > 0 and full > DOMINATED * kept:
+                report["box_shrunk_by"] = full / kept
+    else:
+        report.update(outliers=0, detached=0)
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    report.update(points=len(local), typical_spacing=typical)
+    return Cleaned(local - centre, normals, base + centre, report)
+
+
+def _diagonal(points: np.ndarray) -> float:
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def summary(report: dict) -> str:
+    """'dropped 2 outliers, merged 1,002 duplicate points' (empty when nothing happened)."""
+    parts = []
+    removed = report.get("outliers", 0) + report.get("detached", 0)
+    if removed:
+        parts.append(f"dropped {removed:,} outlier point(s)")
+    if report.get("duplicates"):
+        parts.append(f"merged {report['duplicates']:,} duplicate point(s)")
+    return ", ".join(parts)
