@@ -549,3 +549,39 @@ def test_damaged_safetensors_containers(saved_decoder, tmp_path, damage):
 def test_core_errors_are_the_projects_type():
     with pytest.raises(SDFReconError):
         metrics.evaluate(shapes.reference_mesh("sphere", 8), metrics.Sphere(), samples=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# cancel at scale
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method, phase", [("tangent", "cleaning"), ("neural", "sampling")])
+def test_a_big_job_stops_within_a_second(method, phase):
+    """Neural on 5 M points spent 19 minutes in one uncancellable neighbour query; every
+    query now runs in blocks that check for a cancel."""
+    import time
+
+    from blender_sdf_recon.core import jobs
+
+    if method == "neural":
+        pytest.importorskip("torch")
+    n = 1_000_000 if method == "tangent" else 300_000
+    p, normals = shapes.sample("torus", n, seed=0)
+    settings = core.ReconstructionSettings(method=method, resolution=64)
+    job = jobs.start(f"big-{method}", core.reconstruct, p, normals, settings)
+    try:
+        deadline = time.monotonic() + 120
+        while job.progress.snapshot()[1].phase != phase and job.running:
+            assert time.monotonic() < deadline, job.progress.snapshot()[1]
+            time.sleep(0.01)
+        time.sleep(0.3)  # inside the step
+        assert job.running, f"finished before it could be cancelled in {phase}"
+        t0 = time.monotonic()
+        assert job.cancel(timeout=5.0)
+        assert time.monotonic() - t0 < 1.0
+        assert job.cancelled
+    finally:
+        job.progress.cancel()
+        job.join(30)
+        jobs.forget(job)

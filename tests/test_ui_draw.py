@@ -163,6 +163,8 @@ def test_every_text_fits_the_default_sidebar(bpy_clean, shared_data, method):
         "method": method, "source_object": "bunny-1000", "vertices": 39892, "faces": 79780,
         "timings": {"total": 466.48}, "model_path": pipeline.default_model_path("bunny-1000"),
         "reference": "bunny_gt.ply",
+        "stats": {"cleaning": {"outliers": 3, "detached": 20, "duplicates": 1_000_002,
+                               "warning": "the bounding box is dominated", "outliers_kept": 5}},
         "metrics": {"chamfer_l1_rel": 0.00139, "normal_consistency": 0.9748, "fscore": 0.9957,
                     "tau_rel": 0.01, "hausdorff_rel": 0.0352, "emd_rel": 0.02481,
                     "input_mean_rel": 0.00095, "input_max_rel": 0.005}})

@@ -126,9 +126,10 @@ class BackgroundTask:
     @property
     def warning(self) -> str:
         """What went wrong without failing the job (a trained decoder that could not be
-        saved, so Re-mesh is unavailable); empty when nothing did."""
-        stats = getattr(self._outcome(), "stats", None)
-        return str(stats.get("model_save_error") or "") if isinstance(stats, dict) else ""
+        saved, so Re-mesh is unavailable; a bounding box dominated by far points); empty when
+        nothing did."""
+        warnings = getattr(self._outcome(), "warnings", None)
+        return " ".join(f"{w[0].upper()}{w[1:]}." for w in warnings) if warnings else ""
 
 
 def reconstruction(obj, settings) -> BackgroundTask:

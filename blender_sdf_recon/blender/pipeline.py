@@ -147,7 +147,7 @@ def default_model_path(object_name: str, folder: str = "") -> str:
     import tempfile
 
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", object_name) or "points"
-    stamp = time.strftime("%y%m%d-%H%M%S")
+    stamp = time.strftime("%y%m%d")
     if folder:
         base = Path(bpy.path.abspath(folder))
     elif bpy.data.filepath:
@@ -164,8 +164,9 @@ def default_model_path(object_name: str, folder: str = "") -> str:
             base = Path(tempfile.gettempdir()) / "blender_sdf_recon_models"
     import uuid
 
-    # short enough to read in the sidebar: "bunny-1000_261216-051412_4a8a.pt"
-    return str(base / f"{safe}_{stamp}_{uuid.uuid4().hex[:4]}.pt")
+    # safetensors: no pickle at all; short enough to read in the sidebar:
+    # "bunny-1000_261216_4a8a.safetensors" (the day; the random part keeps names apart)
+    return str(base / f"{safe}_{stamp}_{uuid.uuid4().hex[:4]}.safetensors")
 
 
 def remesh_object(obj, resolution: int, adaptive: bool = True, progress=None,

@@ -70,22 +70,32 @@ def robust_diagonal(points: np.ndarray) -> float:
     return diag
 
 
+def _components(idx: np.ndarray, linked: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the graph whose edges are ``i -> idx[i, j]`` where
+    ``linked[i, j]``: an (N, k) CSR matrix built in place, unlinked entries pointing at their
+    own row (a self-loop changes no component), so no edge list is ever materialised."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n, k = idx.shape
+    index = np.int32 if n < 2**31 - 1 else np.int64
+    own = np.arange(n, dtype=index)[:, None]
+    cols = np.where(linked & (idx < n), idx, own).astype(index, copy=False).ravel()
+    indptr = np.arange(0, n * k + 1, k, dtype=np.int64 if n * k >= 2**31 else index)
+    graph = csr_matrix((np.ones(n * k, dtype=np.int8), cols, indptr), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
 def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=None):
     """Merge points closer than ``eps``: (points, normals, how many were merged away). ``d``,
     ``idx``: a neighbour query already made on ``points``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = len(points)
     if d is None:
         d, idx = knn(points, K, progress)
     close = d <= eps
     if not close.any():
         return points, normals, 0
-    rows = np.repeat(np.arange(n), close.sum(axis=1))
-    cols = idx[close]
-    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
-    count, labels = connected_components(graph, directed=False)
+    count, labels = _components(idx, close)
     # number the groups by their first point, so the output keeps the input's order
     first = np.full(count, n, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n))
@@ -112,9 +122,6 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
 def outlier_mask(points, d, idx):
     """(statistical outliers, detached groups, typical spacing) for ``points`` and their
     neighbour distances ``d`` / indices ``idx``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = len(points)
     with np.errstate(over="ignore", invalid="ignore"):
         mean_d = d.mean(axis=1)
@@ -126,12 +133,8 @@ def outlier_mask(points, d, idx):
     detached = np.zeros(n, dtype=bool)
     if typical > 0 and n > 2 * K:
         # the tree reports "no neighbour" as index n (distance inf) for far-out coordinates
-        idx = np.where(idx < n, idx, np.arange(n)[:, None])
-        linked = (d <= LINK * typical) & ~sor[:, None] & ~sor[idx]
-        rows = np.repeat(np.arange(n), linked.sum(axis=1))
-        graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, idx[linked])),
-                           shape=(n, n))
-        count, labels = connected_components(graph, directed=False)
+        linked = (d <= LINK * typical) & ~sor[:, None] & ~sor[np.minimum(idx, n - 1)]
+        count, labels = _components(idx, linked)
         if count > 1:
             sizes = np.bincount(labels[~sor], minlength=count)
             main = int(np.argmax(sizes))

@@ -93,6 +93,78 @@ def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent") -> int:
     return int(n * per_point + mesh_bytes)
 
 
+#: bytes per input point the stages of a job hold at their peak, measured on 1 M points
+#: (tests/test_memory.py keeps the estimate honest): the cleaned copy and the neighbour lists of
+#: cleaning, the k-d tree and neighbour lists of the other steps
+POINT_BYTES = 96
+CLEAN_BYTES = 450
+NORMALS_BYTES = 400
+TREE_BYTES = 100
+#: per training sample: float32 position and target, the torch copy, float64 noise; and what
+#: loading torch and its kernels takes by itself
+SAMPLE_BYTES = 40
+TORCH_BYTES = 250 << 20
+
+
+def estimate_job(n_points: int, grid: Grid, settings) -> dict[str, int]:
+    """Bytes each stage of a reconstruction of ``n_points`` on ``grid`` needs at its peak
+    (a conservative estimate): {"points": ..., "cleaning": ..., ...}; the job needs the
+    points plus its largest other stage (:func:`job_total`)."""
+    n = int(n_points)
+    stages = {"points": POINT_BYTES * n, "cleaning": CLEAN_BYTES * n}
+    if settings.normals != "given":
+        stages["normals"] = NORMALS_BYTES * n
+        if settings.normals == "estimate":
+            from .normals import HERMITE_MAX_POINTS, refine_resolution
+
+            res = refine_resolution(n) + 1
+            stages["normals"] += 96 * res**3
+            if n <= HERMITE_MAX_POINTS:
+                stages["normals"] += 2 * 8 * (4 * n + 4) ** 2
+    method = settings.method
+    grid_bytes = estimate_memory(grid, settings.adaptive, method)
+    if method == "neural" and not settings.neural.load_model:
+        ns = settings.neural
+        samples = n * ns.samples_per_point * (1.0 + ns.space_samples)
+        stages["training samples"] = int(SAMPLE_BYTES * samples) + TORCH_BYTES
+        stages["grid"] = grid_bytes
+    else:
+        stages["grid"] = grid_bytes + TREE_BYTES * n
+    return stages
+
+
+def job_total(stages: dict[str, int]) -> int:
+    others = [v for k, v in stages.items() if k != "points"]
+    return stages.get("points", 0) + (max(others) if others else 0)
+
+
+def check_job(n_points: int, grid: Grid, settings) -> int:
+    """Raise :class:`ResourceError` when the whole job (points, cleaning, normals, samples,
+    grid: :func:`estimate_job`) would not fit the memory limit or the free memory; return
+    the estimate in bytes."""
+    stages = estimate_job(n_points, grid, settings)
+    need = job_total(stages)
+    limit = settings.max_memory_gb * 1024**3
+    avail = available_memory()
+    worst = max((k for k in stages if k != "points"), key=stages.get)
+    detail = ", ".join(f"{k} {format_bytes(v)}" for k, v in stages.items())
+    shape = "x".join(str(s - 1) for s in grid.shape)
+    hint = {"grid": "Lower the resolution", "training samples": "Lower Samples per Point",
+            "cleaning": "Thin the cloud", "normals": "Give the cloud normals"}.get(worst,
+                                                                                 "Lower it")
+    if need > limit:
+        raise ResourceError(f"this job ({n_points:,} points, a {shape} grid) needs about "
+                            f"{format_bytes(need)} of memory ({detail}), more than the limit of "
+                            f"{format_bytes(limit)}. {hint} (the largest part is {worst}), or "
+                            "raise the memory limit in the advanced settings.")
+    if avail is not None and need > 0.9 * avail:
+        raise ResourceError(f"this job ({n_points:,} points, a {shape} grid) needs about "
+                            f"{format_bytes(need)} of memory ({detail}) but only "
+                            f"{format_bytes(avail)} is free. {hint} (the largest part is "
+                            f"{worst}).")
+    return need
+
+
 def available_memory() -> int | None:
     """Physical memory available now, in bytes (None where it cannot be read)."""
     try:

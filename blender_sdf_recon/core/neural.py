@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import modelfile
+from . import modelfile, neighbors
 from .errors import ModelFileError, ResourceError, SDFReconError
-from .progress import Progress, ensure
+from .progress import CheckOnly, Progress, ensure
 from .settings import NeuralSettings, ReconstructionSettings
 
 MODEL_FORMAT = "blender_sdf_recon.decoder"
@@ -185,8 +185,9 @@ class Samples:
     can be called again for fresh samples each epoch.
     """
 
-    def __init__(self, points, normals, ns: NeuralSettings, seed: int):
+    def __init__(self, points, normals, ns: NeuralSettings, seed: int, progress=None):
         self.points, self.normals, self.ns = points, normals, ns
+        self.progress = progress  # the neighbour queries over every sample check it
         self.rng = np.random.default_rng(seed)
         n = len(points)
         order = self.rng.permutation(n)
@@ -204,6 +205,10 @@ class Samples:
             self._trees[name] = cKDTree(self.points[idx])
         return self._trees[name]
 
+    #: points whose samples are made at a time (and a cancel checked between): bounds the
+    #: float64 temporaries to a few tens of MB whatever the cloud
+    BLOCK = 1 << 12
+
     def _expand(self, idx, name, rng):
         ns, points, normals = self.ns, self.points, self.normals
         k = ns.samples_per_point
@@ -211,19 +216,30 @@ class Samples:
         near = int(round(ns.near_fraction * k)) if ns.near_fraction > 0 else 0
         if near:
             eps[:, :near] *= ns.near_noise_std / ns.noise_std
-        p = points[idx][:, None, :] + eps[..., None] * normals[idx][:, None, :]
-        p = p.reshape(-1, 3)
-        target = eps.reshape(-1)
-        if ns.target in ("nearest", "mixed"):
-            _, j = self._tree(name, idx).query(p, workers=-1)
-            plane = np.einsum("ij,ij->i", p - points[idx][j], normals[idx][j])
-            if ns.target == "nearest":
-                target = plane
-            else:
-                far = np.ones((len(idx), k), dtype=bool)
-                far[:, :near] = False
-                target = np.where(far.reshape(-1), plane, target)
-        return p.astype(np.float32), target.reshape(-1, 1).astype(np.float32)
+        x = np.empty((len(idx) * k, 3), dtype=np.float32)
+        y = np.empty((len(idx) * k, 1), dtype=np.float32)
+        own_points, own_normals = points[idx], normals[idx]
+        tree = self._tree(name, idx) if ns.target in ("nearest", "mixed") else None
+        for start in range(0, len(idx), self.BLOCK):
+            if self.progress is not None:
+                self.progress.check()
+            rows = slice(start, start + self.BLOCK)
+            e = eps[rows]
+            p = (own_points[rows][:, None, :] + e[..., None] * own_normals[rows][:, None, :]
+                 ).reshape(-1, 3)
+            target = e.reshape(-1)
+            if tree is not None:
+                _, j = tree.query(p, workers=-1)
+                plane = np.einsum("ij,ij->i", p - own_points[j], own_normals[j])
+                if ns.target == "nearest":
+                    target = plane
+                else:
+                    far = np.ones(e.shape, dtype=bool)
+                    far[:, :near] = False
+                    target = np.where(far.reshape(-1), plane, target)
+            out = slice(start * k, start * k + len(p))
+            x[out], y[out, 0] = p, target
+        return x, y
 
     def draw_train(self, rng=None):
         rng = rng or self.rng
@@ -231,7 +247,8 @@ class Samples:
         if self.ns.space_samples > 0:
             if self._space is None:
                 self._space = SpaceSampler(self.points[self.train_idx],
-                                           self.normals[self.train_idx])
+                                           self.normals[self.train_idx],
+                                           progress=self.progress)
             xs, ys = self._space.draw(int(round(self.ns.space_samples * len(x))), rng,
                                       min_distance=self.ns.clamp)
             x, y = np.concatenate([x, xs]), np.concatenate([y, ys])
@@ -271,7 +288,7 @@ class SpaceSampler:
     #: same results; the samples lie at least the loss clamp, about two cells, from the surface)
     SIGN_RESOLUTION = 64
 
-    def __init__(self, points, normals, padding=0.1, coarse=32):
+    def __init__(self, points, normals, padding=0.1, coarse=32, progress=None):
         from .grid import make_grid
         from .poisson import prepare_field
         from .settings import ReconstructionSettings
@@ -279,19 +296,26 @@ class SpaceSampler:
 
         g = make_grid(points, coarse, padding, multiple=1)
         self.grid = g
+        self.progress = progress
         self.field = TangentPlaneField(points, normals,
-                                       cutoff_distance(points, 4.0, g.spacing, 2.0))
+                                       cutoff_distance(points, 4.0, g.spacing, 2.0, progress))
         settings = ReconstructionSettings(method="poisson", resolution=self.SIGN_RESOLUTION,
                                           padding=padding)
         self.sign_field, _ = prepare_field(
-            points, normals, make_grid(points, self.SIGN_RESOLUTION, padding), settings)
+            points, normals, make_grid(points, self.SIGN_RESOLUTION, padding), settings,
+            CheckOnly(progress))
 
     def draw(self, count, rng, min_distance=0.0):
         lo, hi = self.grid.bounds()
         q = lo + rng.random((count, 3)) * (hi - lo)
-        v, _ = self.field(q)
-        sign = np.where(self.sign_field(q)[0] < 0, -1.0, 1.0)
-        target = sign * np.abs(v)
+        target = np.empty(count, dtype=np.float64)
+        for start in range(0, count, neighbors.BLOCK):
+            if self.progress is not None:
+                self.progress.check()
+            block = q[start:start + neighbors.BLOCK]
+            v, _ = self.field(block)
+            sign = np.where(self.sign_field(block)[0] < 0, -1.0, 1.0)
+            target[start:start + len(block)] = sign * np.abs(v)
         keep = np.abs(target) >= min_distance
         return q[keep].astype(np.float32), target[keep].reshape(-1, 1).astype(np.float32)
 
@@ -445,7 +469,7 @@ def _train(points, normals, settings, progress):
                             f"is {total:,.0f} training samples (about "
                             f"{total * 40 / 1024**3:.1f} GB); lower Samples per Point to at most "
                             f"{max(1, int(MAX_SAMPLES / len(points) / (1 + ns.space_samples)))}.")
-    sampler = Samples(p_norm, normals, ns, seed)
+    sampler = Samples(p_norm, normals, ns, seed, progress)
     xt, yt = sampler.draw_train()
     val = sampler.draw_val()
     timings["sampling"] = time.perf_counter() - t0

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import neighbors
 from .errors import SDFReconError
 from .progress import ensure
 
@@ -32,14 +33,10 @@ from .progress import ensure
 CUT_COS = 0.5
 
 
-def knn(points: np.ndarray, k: int):
-    from scipy.spatial import cKDTree
-
-    k = int(min(k, len(points) - 1))
-    if k < 2:
+def knn(points: np.ndarray, k: int, progress=None):
+    if int(min(k, len(points) - 1)) < 2:
         raise SDFReconError("at least 3 points are needed to estimate normals.")
-    d, idx = cKDTree(points).query(points, k=k + 1, workers=-1)
-    return d[:, 1:], idx[:, 1:]
+    return neighbors.knn(points, k, progress)
 
 
 def _neighbours(points: np.ndarray, k: int, idx):
@@ -324,7 +321,7 @@ def estimate_oriented(points: np.ndarray, k: int = 8, progress=None, refine: int
     ``refine=0`` stops after the orientation."""
     progress = ensure(progress)
     progress.update("normals", 0.1, detail="PCA")
-    _, idx = knn(points, k)  # one query serves every step below
+    _, idx = knn(points, k, progress)  # one query serves every step below
     normals = estimate(points, k, idx)
     progress.update("normals", 0.3, detail="orienting")
     oriented, _, n_seg = _propagate(points, normals, k, progress=progress, idx=idx)
@@ -370,7 +367,7 @@ def repair(points: np.ndarray, normals: np.ndarray, k: int = 8, progress=None):
     neighbours that disagreed. The lines of the normals are kept."""
     progress = ensure(progress)
     normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-    _, idx = knn(points, k)  # shared by the checks and the votes
+    _, idx = knn(points, k, progress)  # shared by the checks and the votes
     before = inconsistency(points, normals, k, idx)
     progress.update("normals", 0.3, detail="re-orienting")
     # Votes fix scattered flips, thin parts included. A whole region flipped at once is

@@ -15,19 +15,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import neighbors
 from .grid import Grid
 from .progress import ensure
 from .tangent import mean_spacing
 
 
-def point_areas(points: np.ndarray, k: int = 8) -> np.ndarray:
+def point_areas(points: np.ndarray, k: int = 8, progress=None) -> np.ndarray:
     """Surface area each point stands for: pi r^2 with r the mean distance to its k nearest
     neighbours (so dense patches do not outweigh sparse ones)."""
-    from scipy.spatial import cKDTree
-
-    k = min(k, len(points) - 1)
-    d, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
-    r = d[:, 1:].mean(axis=1)
+    d, _ = neighbors.knn(points, k, progress)
+    r = d.mean(axis=1)
     r = np.maximum(r, 1e-12 + 1e-6 * r.max())
     return np.pi * r**2
 
@@ -148,7 +146,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None):
     progress = ensure(progress)
     ps = settings.poisson
     shape = fft_shape(grid, pad=4)
-    areas = point_areas(points)
+    areas = point_areas(points, progress=progress)
     progress.update("solving", 0.1, detail="splatting normals")
     v = splat(points, normals * areas[:, None], grid, shape)
     progress.update("solving", 0.3, detail="spectral solve")
@@ -185,17 +183,18 @@ def _auto_device() -> str:
     return "cuda" if _torch().cuda.is_available() else "cpu"
 
 
-def trimmer(points: np.ndarray, distance_spacings: float):
+def trimmer(points: np.ndarray, distance_spacings: float, progress=None):
     """A post-step that removes faces farther than ``distance_spacings`` mean point spacings
     from every input point (surface Poisson invented to close the shape)."""
     from scipy.spatial import cKDTree
 
-    limit = distance_spacings * mean_spacing(points)
+    limit = distance_spacings * mean_spacing(points, progress)
     tree = cKDTree(points)
 
     def trim(mesh):
         centres = mesh.triangles().mean(axis=1)
-        d, _ = tree.query(centres, workers=-1, distance_upper_bound=limit * 1.0001)
+        d, _ = neighbors.query(tree, centres, progress=progress,
+                               distance_upper_bound=limit * 1.0001)
         keep = d <= limit
         removed = int((~keep).sum())
         if removed == 0:

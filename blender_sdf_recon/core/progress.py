@@ -142,3 +142,21 @@ class NullProgress(Progress):
 
 def ensure(progress: Progress | None) -> Progress:
     return progress if progress is not None else NullProgress()
+
+
+class CheckOnly:
+    """The progress of a helper step run inside another one (the Poisson indicator that signs
+    neural samples, say): it passes a cancel through but reports nothing, so the bar keeps the
+    outer step's phase."""
+
+    def __init__(self, parent: Progress | None):
+        self._parent = ensure(parent)
+
+    def set_phases(self, phase_weights) -> None:
+        pass
+
+    def update(self, phase=None, fraction=0.0, detail=None, **losses) -> None:
+        self._parent.check()
+
+    def check(self) -> None:
+        self._parent.check()

@@ -53,8 +53,17 @@ class ReconstructionResult:
     decoder: object | None = field(default=None, repr=False)
 
     def summary(self) -> str:
-        return (f"{self.mesh.num_vertices:,} vertices, {self.mesh.num_faces:,} faces in "
+        text = (f"{self.mesh.num_vertices:,} vertices, {self.mesh.num_faces:,} faces in "
                 f"{self.timings.get('total', 0.0):.2f} s")
+        cleaned = clean.summary(self.stats.get("cleaning", {}))
+        return f"{text}; {cleaned}" if cleaned else text
+
+    @property
+    def warnings(self) -> list[str]:
+        """What went wrong without failing the job, for the user to read."""
+        found = [self.stats.get("model_save_error"),
+                 self.stats.get("cleaning", {}).get("warning")]
+        return [w for w in found if w]
 
 
 def check_not_flat(points: np.ndarray) -> None:
@@ -68,6 +77,16 @@ def check_not_flat(points: np.ndarray) -> None:
         kind = "on one line" if sv[1] / sv[0] < 1e-7 else "in one plane"
         raise NoSurfaceError(f"no surface found: all points lie {kind}, so they do not enclose "
                              "a volume. A closed surface needs points around a solid.")
+
+
+def _provisional_grid(points: np.ndarray, settings) -> gridmod.Grid:
+    """The grid a job will use as near as can be told before cleaning: the box of the points
+    between their 1st and 99th percentiles on every axis (stray points cannot inflate it)."""
+    sample = points[:: max(1, len(points) // 100_000)]
+    lo, hi = np.quantile(sample, [0.01, 0.99], axis=0)
+    if not float(np.max(hi - lo)) > 0:
+        lo, hi = sample.min(axis=0), sample.max(axis=0) + 1.0
+    return gridmod.make_grid(np.stack([lo, hi]), settings.resolution, settings.padding)
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None,
@@ -95,6 +114,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     t0 = time.perf_counter()
     need_normals = settings.normals == "given"
     cloud = validate_cloud(points, normals, require_normals=need_normals)
+    # the whole job's memory is estimated before any of it runs (and again on the real grid)
+    gridmod.check_job(len(cloud.points), _provisional_grid(cloud.points, settings), settings)
     progress.update("cleaning", 0.0)
     cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
     stats["cleaning"] = cleaned.report
@@ -121,9 +142,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     grid = gridmod.make_grid(points, settings.resolution, settings.padding)
     stats["grid_shape"] = list(grid.shape)
     stats["voxel_size"] = grid.spacing
-    stats["memory_estimate_bytes"] = gridmod.check_memory(grid, settings.adaptive,
-                                                          settings.max_memory_gb,
-                                                          settings.method)
+    stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings)
 
     model_path = None
     decoder = None
@@ -134,7 +153,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         t0 = time.perf_counter()
         progress.update("building field", 0.0)
         cutoff = cutoff_distance(points, settings.tangent.cutoff, grid.spacing,
-                                 settings.tangent.cutoff_voxels)
+                                 settings.tangent.cutoff_voxels, progress)
         coarse = extract._coarse_stride(grid, 16) * grid.spacing * np.sqrt(3.0)
         field_fn = TangentPlaneField(points, normals, cutoff, far_bound=coarse)
         stats["cutoff_distance"] = cutoff
@@ -157,7 +176,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         stats.update(info)
         timings["solve"] = time.perf_counter() - t0
         if settings.poisson.trim:
-            post = poisson.trimmer(points, settings.poisson.trim_distance)
+            post = poisson.trimmer(points, settings.poisson.trim_distance, progress)
     else:  # validate() already refused it; keep the failure loud if that ever changes
         raise SDFReconError(f"unknown method '{settings.method}'.")
 

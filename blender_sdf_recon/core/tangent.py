@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 
-def mean_spacing(points: np.ndarray) -> float:
-    """Mean distance from each point to its nearest other point."""
-    from scipy.spatial import cKDTree
+def mean_spacing(points: np.ndarray, progress=None) -> float:
+    """Mean distance from each point to its nearest other point (duplicates are merged before
+    a reconstruction, so this is not 0 for overlapping scans)."""
+    from .neighbors import knn
 
-    tree = cKDTree(points)
-    d, _ = tree.query(points, k=2, workers=-1)
-    spacing = float(np.mean(d[:, 1]))
-    return spacing if spacing > 0 else float(np.max(d[:, 1]))
+    d, _ = knn(points, 1, progress)
+    spacing = float(np.mean(d[:, 0]))
+    return spacing if spacing > 0 else float(np.max(d[:, 0]))
 
 
 class TangentPlaneField:
@@ -52,9 +52,9 @@ class TangentPlaneField:
 
 
 def cutoff_distance(points: np.ndarray, cutoff_spacings: float, voxel: float,
-                    margin_voxels: float) -> float | None:
+                    margin_voxels: float, progress=None) -> float | None:
     """The trust distance in world units (None when the cut-off is off):
     ``cutoff_spacings`` mean point spacings plus ``margin_voxels`` voxels."""
     if not cutoff_spacings or cutoff_spacings <= 0:
         return None
-    return cutoff_spacings * mean_spacing(points) + margin_voxels * voxel
+    return cutoff_spacings * mean_spacing(points, progress) + margin_voxels * voxel

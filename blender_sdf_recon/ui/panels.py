@@ -9,7 +9,7 @@ import bpy
 from ..blender import pipeline
 from ..core import jobs
 from ..core import settings as S
-from . import operators, preferences
+from . import operators, preferences, properties
 
 #: what fits the default sidebar width at the default UI scale, read off screenshots of
 #: Debian's Blender 4.3 under Xvfb (tests/test_real_window.py): characters on a full-width
@@ -54,8 +54,8 @@ def grid_estimate(obj, st) -> str:
     except SDFReconError:
         return ""
     cells = "×".join(str(c) for c in g.cells)
-    need = gridmod.format_bytes(gridmod.estimate_memory(g, st.adaptive, st.method))
-    return f"Grid {cells}, about {need}"
+    stages = gridmod.estimate_job(len(obj.data.vertices), g, properties.settings_from_props(st))
+    return f"Grid {cells}, about {gridmod.format_bytes(gridmod.job_total(stages))}"
 
 
 def job_lines(state) -> tuple[str, list[str]]:
@@ -110,6 +110,9 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         if estimate:
             layout.label(text=estimate, icon="MEMORY")
         layout.prop(st, "normals")
+        switch = layout.column()
+        switch.use_property_split = False  # its label is longer than the split's column
+        switch.prop(st, "remove_outliers")
         row = layout.row(align=True)
         row.operator(operators.SDF_RECON_OT_estimate_normals.bl_idname, text="Estimate",
                      icon="NORMALS_VERTEX")
@@ -183,6 +186,8 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
         seconds, what = pipeline.mesh_seconds(rec)
         if seconds is not None:
             col.label(text=f"{what} in {seconds:.2f} s")
+        for line in cleaning_lines(rec.get("stats", {}).get("cleaning", {})):
+            col.label(text=line)
         if rec.get("model_path"):
             row = layout.row(align=True)
             row.prop(context.scene.sdf_recon, "remesh_resolution", text="")
@@ -233,6 +238,19 @@ class SDF_RECON_PT_evaluate(_SubPanel, bpy.types.Panel):
         layout.prop(st, "figure_engine")
         layout.prop(st, "figure_cell_size")
         layout.operator(operators.SDF_RECON_OT_render_comparison.bl_idname, icon="RENDER_STILL")
+
+
+def cleaning_lines(report: dict) -> list[str]:
+    """'Dropped 1 outlier point' / 'Merged 1,002 duplicates' for the Result panel."""
+    lines = []
+    removed = report.get("outliers", 0) + report.get("detached", 0)
+    if removed:
+        lines.append(f"Dropped {removed:,} outlier point{'s' if removed > 1 else ''}")
+    if report.get("duplicates"):
+        lines.append(f"Merged {report['duplicates']:,} duplicates")
+    if report.get("warning"):
+        lines.append(f"{report.get('outliers_kept', 0):,} far points kept")
+    return lines
 
 
 def _metric_lines(m: dict) -> list[str]:
