@@ -28,6 +28,7 @@ core = import_module(__package__ + ".core")
 S = import_module(__package__ + ".core.settings")
 clean = import_module(__package__ + ".core.clean")
 pointio = import_module(__package__ + ".core.pointio")
+methods = import_module(__package__ + ".core.methods")
 
 
 def _flag(name: str, meta) -> str:
@@ -71,9 +72,13 @@ def settings_from_args(ns: argparse.Namespace) -> S.ReconstructionSettings:
             raise core.SDFReconError("choose one of --estimate-normals and --repair-normals.")
         given["normals"] = "repair"
     settings = S.ReconstructionSettings()
-    preset = given.get("neural.preset", settings.neural.preset)
-    if preset in S.NEURAL_PRESETS:
-        settings.neural = S.neural_preset(preset)
+    for method in methods.REGISTRY.values():
+        # a method's preset sets its values first; options given beside it override them
+        if method.presets:
+            group = settings.group(method.id)
+            preset = given.get(f"{method.id}.preset", group.preset)
+            if preset in method.presets:
+                setattr(settings, method.id, type(group)(preset=preset, **method.presets[preset]))
     for f, _ in S.iter_fields(S.ReconstructionSettings):
         if f.name in given:
             setattr(settings, f.name, given[f.name])
@@ -94,18 +99,23 @@ def cmd_reconstruct(ns) -> int:
     settings = settings_from_args(ns)
     out = _check_out(ns.out)
     # everything that can be refused is refused before minutes of work
-    if settings.method != "neural":
-        given = [flag for flag, value in (("--load-model", settings.neural.load_model),
-                                          ("--save-model", settings.neural.save_model)) if value]
+    for method in methods.REGISTRY.values():
+        # files a method reads or writes are never silently ignored under another method
+        if method.id == settings.method or not method.exclusive:
+            continue
+        cls = type(settings.group(method.id))
+        given = [_flag(f.name, meta) for f, meta in S.iter_fields(cls)
+                 if f.name in method.exclusive and getattr(settings.group(method.id), f.name)]
         if given:
-            raise core.SDFReconError(f"{' and '.join(given)} apply to --method neural only "
+            raise core.SDFReconError(f"{' and '.join(given)} apply to --method {method.id} only "
                                      f"(this run uses --method {settings.method}).")
     if settings.neural.save_model:
         pointio.check_output(settings.neural.save_model, (".pt", ".safetensors"))
     if ns.blend:
         pointio.check_output(ns.blend, (".blend",))
     t0 = time.perf_counter()
-    cloud = core.read_points(ns.input, require_normals=settings.normals != "estimate")
+    cloud = core.read_points(ns.input, require_normals=settings.normals != "estimate"
+                             and methods.get(settings.method).needs_normals)
     progress = core.Progress(echo=None if ns.quiet else _echo)
     result = core.reconstruct(cloud.points, cloud.normals, settings, progress)
     core.write_mesh(out, result.mesh)

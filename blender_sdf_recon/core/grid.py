@@ -80,14 +80,17 @@ def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent") -> int:
 
     Dense: float32 field + validity + region labels + cube mask per lattice point. Adaptive: the
     field, its rough first fill, an "evaluated" flag, the cube mask and a per-level visited
-    flag. Poisson solves on the whole lattice: the float64 splat (3 channels), its half
-    spectrum, the divergence, the indicator and its gradient, about 96 bytes per point. Plus the
-    mesh, about two triangles per surface cell.
+    flag. A method whose field holds the whole lattice says how many bytes per lattice point
+    it needs (``Method.grid_bytes``: Poisson's spectral solve, 96). Plus the mesh, about two
+    triangles per surface cell.
     """
+    from . import methods
+
     n = grid.num_points
     per_point = 12 if adaptive else 14
-    if method == "poisson":
-        per_point = 96
+    own = methods.REGISTRY[method].grid_bytes if method in methods.REGISTRY else None
+    if own is not None:
+        per_point = own
     surface_cells = 6.0 * n ** (2.0 / 3.0)
     mesh_bytes = surface_cells * 2 * (3 * 8 + 3 * 8)
     return int(n * per_point + mesh_bytes)
@@ -100,16 +103,15 @@ POINT_BYTES = 96
 CLEAN_BYTES = 450
 NORMALS_BYTES = 400
 TREE_BYTES = 100
-#: per training sample: float32 position and target, the torch copy, float64 noise; and what
-#: loading torch and its kernels takes by itself
-SAMPLE_BYTES = 40
-TORCH_BYTES = 250 << 20
 
 
 def estimate_job(n_points: int, grid: Grid, settings) -> dict[str, int]:
     """Bytes each stage of a reconstruction of ``n_points`` on ``grid`` needs at its peak
     (a conservative estimate): {"points": ..., "cleaning": ..., ...}; the job needs the
-    points plus its largest other stage (:func:`job_total`)."""
+    points plus its largest other stage (:func:`job_total`). The method's own stages come from
+    its record (``Method.memory``; default: the grid plus a k-d tree over the points)."""
+    from . import methods
+
     n = int(n_points)
     stages = {"points": POINT_BYTES * n, "cleaning": CLEAN_BYTES * n}
     if settings.normals != "given":
@@ -121,13 +123,10 @@ def estimate_job(n_points: int, grid: Grid, settings) -> dict[str, int]:
             stages["normals"] += 96 * res**3
             if n <= HERMITE_MAX_POINTS:
                 stages["normals"] += 2 * 8 * (4 * n + 4) ** 2
-    method = settings.method
-    grid_bytes = estimate_memory(grid, settings.adaptive, method)
-    if method == "neural" and not settings.neural.load_model:
-        ns = settings.neural
-        samples = n * ns.samples_per_point * (1.0 + ns.space_samples)
-        stages["training samples"] = int(SAMPLE_BYTES * samples) + TORCH_BYTES
-        stages["grid"] = grid_bytes
+    method = methods.get(settings.method)
+    grid_bytes = estimate_memory(grid, settings.adaptive, method.id)
+    if method.memory is not None:
+        stages.update(method.memory(n, grid_bytes, settings))
     else:
         stages["grid"] = grid_bytes + TREE_BYTES * n
     return stages

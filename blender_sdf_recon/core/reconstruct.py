@@ -14,23 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import clean, extract
+from . import clean, extract, methods
 from . import grid as gridmod
 from .errors import NoSurfaceError, SDFReconError
 from .mesh import Mesh
 from .pointio import validate_cloud
 from .progress import Progress, ensure
 from .settings import ReconstructionSettings, validate
-
-# rough share of each phase in a run, per method, for one overall progress bar
-PHASES = {
-    "tangent": {"cleaning": 0.03, "normals": 0.05, "building field": 0.05,
-                "evaluating grid": 0.77, "meshing": 0.1},
-    "poisson": {"cleaning": 0.03, "normals": 0.05, "solving": 0.35, "evaluating grid": 0.42,
-                "meshing": 0.15},
-    "neural": {"cleaning": 0.01, "normals": 0.01, "sampling": 0.01, "training": 0.87,
-               "evaluating grid": 0.08, "meshing": 0.02},
-}
 
 
 @dataclass
@@ -106,13 +96,18 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     settings = validate(copy.deepcopy(settings) if settings is not None
                         else ReconstructionSettings())
     progress = ensure(progress)
-    progress.set_phases(PHASES[settings.method])
+    method = methods.get(settings.method)
+    progress.set_phases(method.phases)
+    missing = method.missing()
+    if missing:
+        raise SDFReconError(f"the {method.label} method needs {', '.join(missing)}, which is not "
+                            "installed in this Python.")
     timings: dict[str, float] = {}
     stats: dict = {}
     t_start = time.perf_counter()
 
     t0 = time.perf_counter()
-    need_normals = settings.normals == "given"
+    need_normals = settings.normals == "given" and method.needs_normals
     cloud = validate_cloud(points, normals, require_normals=need_normals)
     # the whole job's memory is estimated before any of it runs (and again on the real grid)
     gridmod.check_job(len(cloud.points), _provisional_grid(cloud.points, settings), settings)
@@ -144,41 +139,11 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     stats["voxel_size"] = grid.spacing
     stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings)
 
-    model_path = None
-    decoder = None
-    post = None
-    if settings.method == "tangent":
-        from .tangent import TangentPlaneField, cutoff_distance
-
-        t0 = time.perf_counter()
-        progress.update("building field", 0.0)
-        cutoff = cutoff_distance(points, settings.tangent.cutoff, grid.spacing,
-                                 settings.tangent.cutoff_voxels, progress)
-        coarse = extract._coarse_stride(grid, 16) * grid.spacing * np.sqrt(3.0)
-        field_fn = TangentPlaneField(points, normals, cutoff, far_bound=coarse)
-        stats["cutoff_distance"] = cutoff
-        timings["field"] = time.perf_counter() - t0
-    elif settings.method == "neural":
-        from . import neural
-
-        field_fn, info = neural.prepare_field(points, normals, settings, progress,
-                                              origin=origin)
-        timings.update(info.pop("timings", {}))
-        model_path = info.pop("model_path", None)
-        decoder = info.pop("trained")
-        stats.update(info)
-    elif settings.method == "poisson":
-        from . import poisson
-
-        t0 = time.perf_counter()
-        progress.update("solving", 0.0)
-        field_fn, info = poisson.prepare_field(points, normals, grid, settings, progress)
-        stats.update(info)
-        timings["solve"] = time.perf_counter() - t0
-        if settings.poisson.trim:
-            post = poisson.trimmer(points, settings.poisson.trim_distance, progress)
-    else:  # validate() already refused it; keep the failure loud if that ever changes
-        raise SDFReconError(f"unknown method '{settings.method}'.")
+    prepared = method.prepare(methods.Job(points=points, normals=normals, grid=grid,
+                                          settings=settings, progress=progress, origin=origin))
+    field_fn, post = prepared.field, prepared.post
+    stats.update(prepared.stats)
+    timings.update(prepared.timings)
 
     t0 = time.perf_counter()
     mesh, xstats = extract.extract_surface(field_fn, grid, adaptive=settings.adaptive,
@@ -200,7 +165,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
                       "vertices": mesh.num_vertices})
     return ReconstructionResult(mesh=mesh, settings=settings, timings=timings, stats=stats,
                                 points=points + origin, normals=normals, origin=origin,
-                                model_path=model_path, decoder=decoder)
+                                model_path=prepared.model_path, decoder=prepared.model)
 
 
 def remesh(model, resolution: int = 256, padding: float | None = None, adaptive: bool = True,

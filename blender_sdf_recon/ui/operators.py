@@ -10,7 +10,8 @@ from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringPrope
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..blender import background, objects, pipeline
-from ..core import jobs
+from ..core import jobs, methods
+from ..core import settings as S
 from ..core.errors import SDFReconError
 from ..core.progress import Progress
 from . import preferences, properties
@@ -313,10 +314,11 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        settings = context.scene.sdf_recon
-        if settings.method == "neural" and not preferences.torch_available():
-            cls.poll_message_set("The Neural method needs PyTorch, which is not installed in "
-                                 "Blender's Python")
+        method = methods.REGISTRY.get(context.scene.sdf_recon.method)
+        missing = preferences.missing_modules(method) if method is not None else []
+        if missing:
+            cls.poll_message_set(f"The {method.label} method needs {', '.join(missing)}, which "
+                                 "is not installed in Blender's Python")
             return False
         return True
 
@@ -328,9 +330,11 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
         else:
             obj = target_object(context)
         settings = scene_settings(context)
-        if settings.method == "neural" and obj is not None:
+        group = settings.group(settings.method) if settings.method in S.GROUPS else None
+        if obj is not None and group is not None and hasattr(group, "save_model"):
+            # a method that trains a model keeps it next to the .blend (re-mesh, reuse)
             prefs = preferences.get(context)
-            settings.neural.save_model = pipeline.default_model_path(
+            group.save_model = pipeline.default_model_path(
                 obj.name, prefs.model_dir if prefs is not None else "")
         return background.reconstruction(obj, settings)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import bpy
 
 from ..blender import pipeline
-from ..core import jobs
+from ..core import jobs, methods
 from ..core import settings as S
 from . import operators, preferences, properties
 
@@ -36,6 +36,14 @@ def _draw_fields(layout, pg, cls, advanced: bool, skip=()):
             col = layout.column()
             col.use_property_split = False
             col.prop(pg, f.name)
+
+
+def _draw_method(layout, st, advanced: bool) -> None:
+    """The chosen method's own settings (its registry record's dataclass)."""
+    method = methods.REGISTRY.get(st.method)
+    group = getattr(st, st.method, None) if method is not None else None
+    if group is not None and method.settings is not None:
+        _draw_fields(layout, group, method.settings, advanced=advanced)
 
 
 def grid_estimate(obj, st) -> str:
@@ -102,8 +110,11 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         if st.points_object is None and obj is not None:
             layout.label(text=f"Using active: {obj.name}", icon="OBJECT_DATA")
         layout.prop(st, "method")
-        if st.method == "neural" and not preferences.torch_available():
-            layout.label(text="Neural needs PyTorch (missing)", icon="ERROR")
+        method = methods.REGISTRY.get(st.method)
+        missing = preferences.missing_modules(method) if method is not None else []
+        if missing:
+            layout.label(text=f"{method.label} needs {', '.join(missing)} (missing)",
+                         icon="ERROR")
         layout.prop(st, "resolution")
         layout.prop(st, "padding")
         estimate = grid_estimate(obj, st)
@@ -121,12 +132,7 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         if obj is not None and "normal" not in obj.data.attributes and not obj.data.polygons:
             layout.label(text="No normals: estimate them, or set Normals to Estimate",
                          icon="ERROR")
-        if st.method == "tangent":
-            _draw_fields(layout, st.tangent, S.TangentSettings, advanced=False)
-        elif st.method == "poisson":
-            _draw_fields(layout, st.poisson, S.PoissonSettings, advanced=False)
-        elif st.method == "neural":
-            _draw_fields(layout, st.neural, S.NeuralSettings, advanced=False)
+        _draw_method(layout, st, advanced=False)
         layout.prop(st, "seed")
 
         job = jobs.get(obj.name) if obj is not None else None
@@ -159,13 +165,7 @@ class SDF_RECON_PT_advanced(_SubPanel, bpy.types.Panel):
         layout = self.split_layout()
         st = context.scene.sdf_recon
         _draw_fields(layout, st, S.ReconstructionSettings, advanced=True)
-        if st.method == "tangent":
-            _draw_fields(layout, st.tangent, S.TangentSettings, advanced=True)
-        elif st.method == "poisson":
-            _draw_fields(layout, st.poisson, S.PoissonSettings, advanced=True)
-        elif st.method == "neural":
-            col = layout.column()
-            _draw_fields(col, st.neural, S.NeuralSettings, advanced=True)
+        _draw_method(layout.column(), st, advanced=True)
 
 
 class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):

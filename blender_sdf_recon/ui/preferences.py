@@ -18,6 +18,22 @@ def torch_available() -> bool:
     return importlib.util.find_spec("torch") is not None
 
 
+#: how the panel names a module a method requires
+MODULE_NAMES = {"torch": "PyTorch"}
+
+
+def missing_modules(method) -> list[str]:
+    """The display names of the modules ``method`` (a registry record) needs and Blender's
+    Python lacks."""
+    missing = []
+    for module in method.requires:
+        found = torch_available() if module == "torch" else (
+            importlib.util.find_spec(module) is not None)
+        if not found:
+            missing.append(MODULE_NAMES.get(module, module))
+    return missing
+
+
 class SDF_RECON_AP_preferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_ID
 

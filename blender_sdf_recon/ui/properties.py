@@ -14,6 +14,7 @@ from bpy.props import (
     StringProperty,
 )
 
+from ..core import methods
 from ..core import settings as S
 
 _INT32 = 2**31 - 1
@@ -61,16 +62,23 @@ def make_property(f, meta, update=None):
     raise TypeError(f"no property type for field {f.name}")
 
 
-def _neural_edited(self, context):
+def _presets_of(pg) -> dict:
+    """The presets of the method whose settings group ``pg`` is."""
+    owner = getattr(type(pg), "sdf_recon_method", None)
+    method = methods.REGISTRY.get(owner)
+    return method.presets if method is not None else {}
+
+
+def _edited(self, context):
     """Editing a hyperparameter by hand makes the recipe Custom."""
     if _applying_preset or self.preset == "custom":
         return
-    if values_differ(self, S.NEURAL_PRESETS.get(self.preset, {})):
+    if values_differ(self, _presets_of(self).get(self.preset, {})):
         self.preset = "custom"
 
 
 def _preset_changed(self, context):
-    if self.preset in S.NEURAL_PRESETS:
+    if self.preset in _presets_of(self):
         apply_preset(self, self.preset)
 
 
@@ -89,43 +97,35 @@ def apply_preset(pg, name: str) -> None:
     global _applying_preset
     _applying_preset = True
     try:
-        for key, value in S.NEURAL_PRESETS[name].items():
+        for key, value in _presets_of(pg)[name].items():
             setattr(pg, key, value)
     finally:
         _applying_preset = False
 
 
-def _group_class(name: str, cls, update_for=None):
+def _group_class(method):
+    """The PropertyGroup of ``method``'s settings (``scene.sdf_recon.<id>``); with presets, a
+    ``preset`` field applies one and editing any other value switches it to custom."""
     annotations = {}
-    for f, meta in S.iter_fields(cls):
+    for f, meta in S.iter_fields(method.settings):
         if not meta.get("ui", True):
             continue
-        update = update_for(f.name) if update_for else None
+        update = None
+        if method.presets:
+            update = _preset_changed if f.name == "preset" else _edited
         annotations[f.name] = make_property(f, meta, update)
-    return type(name, (bpy.types.PropertyGroup,), {"__annotations__": annotations,
-                                                    "__module__": __name__})
-
-
-def _neural_update(name):
-    return _preset_changed if name == "preset" else _neural_edited
-
-
-SDF_RECON_PG_tangent = _group_class("SDF_RECON_PG_tangent", S.TangentSettings)
-SDF_RECON_PG_neural = _group_class("SDF_RECON_PG_neural", S.NeuralSettings, _neural_update)
-SDF_RECON_PG_poisson = _group_class("SDF_RECON_PG_poisson", S.PoissonSettings)
+    return type(f"SDF_RECON_PG_{method.id}", (bpy.types.PropertyGroup,),
+                {"__annotations__": annotations, "__module__": __name__,
+                 "sdf_recon_method": method.id})
 
 
 def _is_mesh(self, obj):
     return obj.type == "MESH"
 
 
+#: the panel's own state beside the settings
 _top = {}
-for _f, _meta in S.iter_fields(S.ReconstructionSettings):
-    _top[_f.name] = make_property(_f, _meta)
 _top.update({
-    "tangent": PointerProperty(type=SDF_RECON_PG_tangent),
-    "neural": PointerProperty(type=SDF_RECON_PG_neural),
-    "poisson": PointerProperty(type=SDF_RECON_PG_poisson),
     "points_object": PointerProperty(
         type=bpy.types.Object, name="Points", poll=_is_mesh,
         description="The point object (or any mesh) to reconstruct; empty: the active object"),
@@ -164,11 +164,25 @@ _top.update({
         name="Re-mesh Resolution", default=256, min=8, max=2048,
         description="Resolution for re-extracting a Neural result from its saved decoder"),
 })
-SDF_RECON_PG_settings = type("SDF_RECON_PG_settings", (bpy.types.PropertyGroup,),
-                             {"__annotations__": _top, "__module__": __name__})
 
-CLASSES = [SDF_RECON_PG_tangent, SDF_RECON_PG_neural, SDF_RECON_PG_poisson,
-           SDF_RECON_PG_settings]
+
+def build_classes() -> list:
+    """The PropertyGroup classes, made from the method registry as it is now: one group per
+    method with settings, and ``SDF_RECON_PG_settings`` (the common fields, a pointer per
+    method, and the panel's own state). Registration calls this, so a method registered
+    before the add-on is enabled has its settings in the panel."""
+    groups = [_group_class(m) for m in methods.REGISTRY.values() if m.settings is not None]
+    annotations = {f.name: make_property(f, meta)
+                   for f, meta in S.iter_fields(S.ReconstructionSettings)}
+    annotations.update({g.sdf_recon_method: PointerProperty(type=g) for g in groups})
+    annotations.update(_top)
+    settings = type("SDF_RECON_PG_settings", (bpy.types.PropertyGroup,),
+                    {"__annotations__": annotations, "__module__": __name__})
+    return [*groups, settings]
+
+
+#: the classes of the current registration (``registration.register`` rebuilds them)
+CLASSES = build_classes()
 
 
 def _value(pg, name):
@@ -185,7 +199,9 @@ def settings_from_props(pg, device: str | None = None) -> S.ReconstructionSettin
     top = {f.name: _value(pg, f.name) for f, _ in S.iter_fields(S.ReconstructionSettings)}
     groups = {}
     for group, cls in S.GROUPS.items():
-        sub = getattr(pg, group)
+        sub = getattr(pg, group, None)
+        if sub is None:  # a method registered after the panel's properties were made
+            continue
         values = {f.name: _value(sub, f.name) for f, meta in S.iter_fields(cls)
                   if meta.get("ui", True)}
         groups[group] = cls(**values)
@@ -204,8 +220,10 @@ def props_from_settings(pg, settings: S.ReconstructionSettings) -> None:
     _applying_preset = True
     try:
         for group, cls in S.GROUPS.items():
-            sub_settings = getattr(settings, group)
-            sub = getattr(pg, group)
+            sub_settings = settings.group(group)
+            sub = getattr(pg, group, None)
+            if sub is None:
+                continue
             for f, meta in S.iter_fields(cls):
                 if meta.get("ui", True):
                     setattr(sub, f.name, getattr(sub_settings, f.name))
@@ -214,7 +232,7 @@ def props_from_settings(pg, settings: S.ReconstructionSettings) -> None:
 
 
 def register_properties():
-    bpy.types.Scene.sdf_recon = PointerProperty(type=SDF_RECON_PG_settings)
+    bpy.types.Scene.sdf_recon = PointerProperty(type=CLASSES[-1])
 
 
 def unregister_properties():

@@ -7,7 +7,8 @@ import bpy
 from ..core import jobs
 from . import operators, panels, preferences, properties
 
-_CLASSES = (properties.CLASSES + preferences.CLASSES + operators.CLASSES + panels.CLASSES)
+#: what register() registered, for unregister()
+_CLASSES: list = []
 
 
 @bpy.app.handlers.persistent
@@ -17,6 +18,10 @@ def _cancel_jobs_on_load(*_args):
 
 
 def register():
+    # the settings' PropertyGroups are made from the method registry as it is now
+    properties.CLASSES = properties.build_classes()
+    _CLASSES[:] = (properties.CLASSES + preferences.CLASSES + operators.CLASSES
+                   + panels.CLASSES)
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
@@ -41,3 +46,4 @@ def unregister():
     properties.unregister_properties()
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)
+    _CLASSES.clear()

@@ -1,0 +1,131 @@
+"""The reconstruction methods, as plug-ins.
+
+A method is one module in this package that defines ``METHOD = Method(...)``: its id, label and
+description, its settings dataclass (fields made with :func:`..spec.spec`; it becomes
+``ReconstructionSettings.<id>``, the panel's ``scene.sdf_recon.<id>`` and the CLI's options),
+the phases of its progress bar, its memory estimate, the Python modules it needs (``torch``), and
+``prepare(job) -> Prepared``, which builds the field the extraction meshes. Everything that
+lists methods (settings validation, the CLI, the panel and its properties, the memory guard,
+the operators' polls, the record of a result) reads :data:`REGISTRY`, so adding a method is one
+new module, one line in :data:`BUILTIN` and its tests. :func:`register` adds one at run time (a
+script's own method, or a test's toy).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..errors import SDFReconError
+
+#: the methods that ship, in the order the panel and the CLI list them (module names here)
+BUILTIN = (
+    "tangent",
+    "neural",
+    "poisson",
+)
+
+#: the common phases every run goes through around a method's own
+COMMON_PHASES = ("cleaning", "normals", "evaluating grid", "meshing")
+
+
+@dataclass
+class Job:
+    """What ``prepare`` gets: the cleaned cloud around its local origin, and the run."""
+
+    points: Any  #: (N, 3) float64, local coordinates (world minus ``origin``)
+    normals: Any  #: (N, 3) unit normals, or None for a method that needs none
+    grid: Any  #: the extraction grid (local coordinates)
+    settings: Any  #: the whole ReconstructionSettings (``settings.<id>`` is the method's own)
+    progress: Any
+    origin: Any  #: (3,) float64 local origin
+
+
+@dataclass
+class Prepared:
+    """What ``prepare`` returns."""
+
+    #: (n, 3) float64 local points -> ((n,) float32 signed distance, (n,) bool "trusted" mask or
+    #: None); untrusted values only give the inside/outside sign, no surface is made there
+    field: Callable
+    stats: dict = field(default_factory=dict)  #: merged into the result's stats
+    timings: dict = field(default_factory=dict)  #: seconds per phase, merged into timings
+    post: Callable | None = None  #: mesh -> (mesh, faces removed), run after extraction
+    model_path: str | None = None  #: a file the method saved (a trained decoder)
+    model: Any = None  #: the trained model, for re-meshing without a file
+
+
+@dataclass(frozen=True)
+class Method:
+    id: str
+    label: str
+    description: str
+    #: (Job) -> Prepared
+    prepare: Callable
+    #: the settings dataclass (``spec`` fields), or None for a method without settings
+    settings: type | None = None
+    #: share of each phase of a run, the common ones included, for one overall progress bar
+    phases: dict = field(default_factory=dict)
+    #: bytes per grid lattice point the method's field needs at its peak; None: the
+    #: extraction's own (12 adaptive, 14 dense)
+    grid_bytes: int | None = None
+    #: (n_points, grid_bytes, settings) -> {stage: bytes} for the method's own stages (the grid
+    #: included); None: the grid plus a k-d tree over the points
+    memory: Callable | None = None
+    #: Python modules the method imports (the panel and operators check them)
+    requires: tuple = ()
+    #: whether the method needs normals (False: positions suffice; given ones are used)
+    needs_normals: bool = True
+    #: settings fields that only mean something with this method (files it reads or writes):
+    #: the CLI refuses them with another method rather than ignoring them
+    exclusive: tuple = ()
+    #: named presets of the method's settings ({name: {field: value}}), with a ``preset``
+    #: field in the settings; editing a value in the panel switches to "custom"
+    presets: dict = field(default_factory=dict)
+
+    def missing(self) -> list[str]:
+        """The required modules that cannot be imported here."""
+        return [m for m in self.requires if importlib.util.find_spec(m) is None]
+
+
+#: id -> Method, in listing order
+REGISTRY: dict[str, Method] = {}
+#: [(id, label, description)] of every method: the ``method`` setting's choices (one live list,
+#: so a method registered later is a valid choice everywhere)
+CHOICES: list[tuple[str, str, str]] = []
+
+
+def register(method: Method) -> Method:
+    """Add ``method`` (or replace the one with its id)."""
+    if not method.id.isidentifier():
+        raise ValueError(f"method id {method.id!r} must be a Python identifier")
+    if method.id in ("method",) or method.id.startswith("_"):
+        raise ValueError(f"method id {method.id!r} is reserved")
+    REGISTRY[method.id] = method
+    CHOICES[:] = [(m.id, m.label, m.description) for m in REGISTRY.values()]
+    return method
+
+
+def unregister(method_id: str) -> None:
+    REGISTRY.pop(method_id, None)
+    CHOICES[:] = [(m.id, m.label, m.description) for m in REGISTRY.values()]
+
+
+def get(method_id: str) -> Method:
+    try:
+        return REGISTRY[method_id]
+    except KeyError:
+        raise SDFReconError(f"unknown method '{method_id}'; choose one of "
+                            f"{', '.join(REGISTRY)}.") from None
+
+
+def groups() -> dict[str, type]:
+    """{method id: settings dataclass} of the methods that have settings."""
+    return {m.id: m.settings for m in REGISTRY.values() if m.settings is not None}
+
+
+for _name in BUILTIN:
+    register(importlib.import_module(f"{__name__}.{_name}").METHOD)

@@ -1,0 +1,92 @@
+"""Settings fields with the metadata the panel, the CLI and validation are generated from.
+
+Each field of a settings dataclass is made with :func:`spec`: ``label``, ``help``,
+``min``/``max`` (hard limits, enforced by :func:`check_value`), ``choices``
+(``[(id, label, description), ...]`` for enums), ``advanced`` (panel sub-section), ``cli`` (the
+option name when it is not ``--field-name``) and ``ui`` (False: not in the panel). The choice
+lists here are shared by several methods.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import field
+
+import numpy as np
+
+from .errors import SDFReconError
+
+DEVICES = [
+    ("cpu", "CPU", "Train on the processor"),
+    ("cuda", "CUDA", "Train on an NVIDIA GPU (needs a CUDA build of torch)"),
+    ("mps", "Apple MPS", "Train on an Apple-silicon GPU"),
+    ("auto", "Automatic", "CUDA, then MPS, else CPU"),
+]
+PRECISIONS = [
+    ("auto", "Automatic", "bfloat16 where the hardware supports it, else float32"),
+    ("fp32", "float32", "Full precision everywhere"),
+    ("bf16", "bfloat16", "bfloat16 autocast for training and evaluation (falls back to float32 "
+                         "where unsupported)"),
+]
+ACTIVATIONS = [
+    ("prelu", "PReLU", "One learnable slope shared by all channels (DeepSDF)"),
+    ("relu", "ReLU", "Rectified linear"),
+    ("softplus", "Softplus", "Smooth ReLU (beta 100), pairs with geometric initialisation"),
+    ("silu", "SiLU", "x * sigmoid(x): smooth like Softplus, about 3x cheaper on CPUs"),
+    ("ssilu10", "SiLU (beta 10)", "x * sigmoid(10 x): a smooth ReLU that keeps geometric "
+                                  "initialisation working"),
+    ("ssilu30", "SiLU (beta 30)", "x * sigmoid(30 x): closer to ReLU"),
+    ("ssilu50", "SiLU (beta 50)", "x * sigmoid(50 x): closer still"),
+]
+SCHEDULES = [
+    ("step", "Step", "Multiply the learning rate by gamma at the milestone epochs"),
+    ("onecycle", "One cycle", "Warm up then anneal (cosine) over the whole run"),
+    ("constant", "Constant", "No schedule"),
+]
+
+
+def spec(default, help: str, *, label: str | None = None, min=None, max=None, choices=None,
+         advanced: bool = False, cli: str | None = None, ui: bool = True, subtype: str = "NONE",
+         factory=None):
+    """A dataclass field with the metadata the UI and CLI generators read."""
+    meta = {"help": help, "label": label, "min": min, "max": max, "choices": choices,
+            "advanced": advanced, "cli": cli, "ui": ui, "subtype": subtype}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def check_value(name: str, value, default, meta) -> None:
+    """Raise :class:`SDFReconError` unless ``value`` fits a field whose default is
+    ``default``: the same type (a whole number for an int field, true or false for a switch), a
+    finite number (NaN and infinity compare False with every bound, so they are refused by
+    name), within ``min``/``max``, one of the ``choices``."""
+    if meta.get("choices"):
+        ids = [c[0] for c in meta["choices"]]
+        if value not in ids:
+            raise SDFReconError(f"setting '{name}' is {value!r}; choose one of "
+                                f"{', '.join(ids)}.")
+        return
+    if isinstance(default, bool):
+        if not isinstance(value, (bool, np.bool_)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be true or false.")
+        return
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be text.")
+        return
+    if isinstance(default, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a whole number.")
+    elif isinstance(default, float):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                          np.floating)):
+            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a number.")
+        if not math.isfinite(value):
+            raise SDFReconError(f"setting '{name}' is {value}; it must be a finite number.")
+    else:
+        return
+    if meta.get("min") is not None and value < meta["min"]:
+        raise SDFReconError(f"setting '{name}' is {value}; it must be at least {meta['min']}.")
+    if meta.get("max") is not None and value > meta["max"]:
+        raise SDFReconError(f"setting '{name}' is {value}; it must be at most {meta['max']}.")

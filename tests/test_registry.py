@@ -1,0 +1,156 @@
+"""Methods are plug-ins: a toy method registered here (nothing else edited) is a valid setting,
+runs through reconstruct, has its CLI options and its panel settings, and its memory estimate
+and requirements are honoured."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from blender_sdf_recon import cli, core
+from blender_sdf_recon.core import methods
+from blender_sdf_recon.core import settings as S
+from blender_sdf_recon.core.spec import spec
+
+
+@dataclass
+class ToySettings:
+    toy_radius: float = spec(0.5, "Radius of the toy's sphere, as a fraction of the points' "
+                             "mean distance from their centre", min=0.01, max=10.0,
+                             label="Toy Radius")
+    toy_detail: int = spec(3, "An advanced toy setting", min=1, max=9, advanced=True,
+                           label="Toy Detail")
+
+
+def _prepare(job):
+    centre = job.points.mean(axis=0)
+    radius = job.settings.toy.toy_radius * np.linalg.norm(job.points - centre, axis=1).mean()
+    job.progress.update("evaluating grid", 0.0)
+
+    def field(q):
+        return (np.linalg.norm(np.asarray(q) - centre, axis=1) - radius).astype(np.float32), None
+
+    return methods.Prepared(field=field, stats={"toy_radius_used": float(radius)},
+                            timings={"toy": 0.0})
+
+
+def _toy(**changes):
+    values = dict(id="toy", label="Toy", description="A sphere around the points (a test)",
+                  settings=ToySettings, prepare=_prepare, needs_normals=False,
+                  phases={"cleaning": 0.1, "normals": 0.1, "evaluating grid": 0.7,
+                          "meshing": 0.1})
+    values.update(changes)
+    return methods.Method(**values)
+
+
+@pytest.fixture
+def toy():
+    method = methods.register(_toy())
+    yield method
+    methods.unregister("toy")
+    assert "toy" not in S.GROUPS
+
+
+def test_builtin_methods_come_from_the_registry():
+    assert list(methods.REGISTRY) == ["tangent", "neural", "poisson"]
+    assert [m[0] for m in S.METHODS] == list(methods.REGISTRY)
+    assert set(S.GROUPS) == {"tangent", "neural", "poisson"}
+    assert methods.get("neural").requires == ("torch",)
+    with pytest.raises(core.SDFReconError, match="unknown method 'nope'"):
+        methods.get("nope")
+
+
+def test_a_registered_method_is_a_valid_setting_with_its_own_group(toy):
+    s = S.ReconstructionSettings(method="toy")
+    assert s.toy.toy_radius == 0.5
+    S.validate(s)
+    s.toy.toy_radius = float("nan")
+    with pytest.raises(core.SDFReconError, match="toy.toy_radius"):
+        S.validate(s)
+    again = S.ReconstructionSettings.from_dict(S.ReconstructionSettings(method="toy").to_dict())
+    assert again.method == "toy" and again.toy.toy_radius == 0.5
+
+
+def test_reconstruct_runs_a_registered_method_without_normals(toy, sphere_cloud):
+    points, _ = sphere_cloud
+    settings = S.ReconstructionSettings(method="toy", resolution=32)
+    settings.toy.toy_radius = 0.5
+    result = core.reconstruct(points, None, settings)
+    r = np.linalg.norm(result.mesh.vertices - points.mean(axis=0), axis=1)
+    assert abs(r.mean() - 0.5) < 0.02
+    assert result.stats["toy_radius_used"] == pytest.approx(0.5, rel=1e-2)
+    assert result.mesh.info["method"] == "toy"
+
+
+def test_the_cli_has_the_methods_options(toy, tmp_path, capsys, sphere_cloud):
+    points, normals = sphere_cloud
+    src = tmp_path / "s.xyz"
+    core.write_points(src, points, None)
+    with pytest.raises(SystemExit):
+        cli.main(["reconstruct", "--help"])
+    text = capsys.readouterr().out
+    assert "--toy-radius" in text and "toy method options" in text
+    out = tmp_path / "s.ply"
+    assert cli.main(["reconstruct", str(src), "--method", "toy", "--toy-radius", "0.25",
+                     "--resolution", "32", "--out", str(out), "--quiet"]) == 0
+    mesh = core.read_mesh(out)
+    assert abs(np.linalg.norm(mesh.vertices, axis=1).mean() - 0.25) < 0.02
+    assert cli.main(["reconstruct", str(src), "--method", "toy", "--toy-radius", "nan",
+                     "--out", str(out)]) == 1
+    assert "toy.toy_radius" in capsys.readouterr().err
+
+
+def test_the_memory_guard_asks_the_method(sphere_cloud):
+    methods.register(_toy(memory=lambda n, grid_bytes, s: {"toy tables": 10 << 40}))
+    try:
+        points, normals = sphere_cloud
+        with pytest.raises(core.ResourceError, match="toy tables"):
+            core.reconstruct(points, normals, S.ReconstructionSettings(method="toy"))
+    finally:
+        methods.unregister("toy")
+
+
+def test_a_missing_requirement_is_named(sphere_cloud):
+    methods.register(_toy(requires=("no_such_module_for_sdf_recon",)))
+    try:
+        points, normals = sphere_cloud
+        with pytest.raises(core.SDFReconError, match="no_such_module_for_sdf_recon"):
+            core.reconstruct(points, normals, S.ReconstructionSettings(method="toy"))
+    finally:
+        methods.unregister("toy")
+
+
+@pytest.mark.blender
+def test_the_panel_shows_a_registered_methods_settings(addon):
+    """Registered before the add-on is (re-)enabled, the toy gets its PropertyGroup, its
+    fields in the main and advanced panels, and the operator's poll sees its requirement."""
+    import blender_sdf_recon
+    from blender_sdf_recon.ui import panels
+    from test_ui_draw import draw
+
+    bpy = addon
+    blender_sdf_recon.unregister()
+    methods.register(_toy(requires=("no_such_module_for_sdf_recon",)))
+    try:
+        blender_sdf_recon.register()
+        bpy.ops.wm.read_homefile(app_template="", use_empty=True)
+        st = bpy.context.scene.sdf_recon
+        st.method = "toy"
+        assert st.toy.toy_radius == pytest.approx(0.5)
+        log = draw(panels.SDF_RECON_PT_main, bpy.context)
+        assert ("prop", "toy_radius") in log and ("prop", "toy_detail") not in log
+        assert ("prop", "toy_detail") in draw(panels.SDF_RECON_PT_advanced, bpy.context)
+        assert any(k == "label" and "Toy needs no_such_module_for_sdf_recon" in t
+                   for k, t in log), log
+        assert not bpy.ops.sdf_recon.reconstruct.poll()
+        from blender_sdf_recon.ui import properties
+
+        st.toy.toy_radius = 0.3
+        assert properties.settings_from_props(st).toy.toy_radius == pytest.approx(0.3)
+    finally:
+        blender_sdf_recon.unregister()
+        methods.unregister("toy")
+        blender_sdf_recon.register()
+    assert not hasattr(bpy.context.scene.sdf_recon, "toy")
