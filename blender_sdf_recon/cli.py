@@ -122,6 +122,8 @@ def cmd_reconstruct(ns) -> int:
     if result.stats.get("model_save_error"):
         print(f"warning: {result.stats['model_save_error']}; the mesh was written.",
               file=sys.stderr)
+    if result.stats.get("method_warning"):
+        print(f"warning: {result.stats['method_warning']}", file=sys.stderr)
     cleaning = result.stats.get("cleaning", {})
     if cleaning.get("warning"):
         print(f"warning: {cleaning['warning']}", file=sys.stderr)
@@ -143,7 +145,12 @@ def cmd_reconstruct(ns) -> int:
         print(json.dumps({"out": str(out), "vertices": result.mesh.num_vertices,
                           "faces": result.mesh.num_faces, "timings": result.timings,
                           "model_path": result.model_path, "seconds": total,
-                          "normals": report, "cleaning": cleaning}, default=float))
+                          "normals": report, "cleaning": cleaning,
+                          "warnings": result.warnings,
+                          # the method's own report (a prior's fit residual...), if it has one
+                          settings.method: {k: v for k, v in
+                                            result.stats.get(settings.method, {}).items()
+                                            if k != "code"}}, default=float))
     else:
         print(f"{out}: {result.summary()} ({total:.2f} s with file I/O)")
     return 0
@@ -400,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--cell-size", type=int, default=320, help="figure pixels per cell")
     demo.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
     demo.set_defaults(func=cmd_demo)
+    import_module(__package__ + ".spaces_cli").add_parsers(sub)
     return parser
 
 

@@ -54,9 +54,9 @@ def toy():
 
 
 def test_builtin_methods_come_from_the_registry():
-    assert list(methods.REGISTRY) == ["tangent", "neural", "poisson"]
+    assert list(methods.REGISTRY) == ["tangent", "neural", "poisson", "prior"]
     assert [m[0] for m in S.METHODS] == list(methods.REGISTRY)
-    assert set(S.GROUPS) == {"tangent", "neural", "poisson"}
+    assert set(S.GROUPS) == {"tangent", "neural", "poisson", "prior"}
     assert methods.get("neural").requires == ("torch",)
     with pytest.raises(core.SDFReconError, match="unknown method 'nope'"):
         methods.get("nope")
@@ -126,9 +126,10 @@ def test_a_missing_requirement_is_named(sphere_cloud):
 def test_the_panel_shows_a_registered_methods_settings(addon):
     """Registered before the add-on is (re-)enabled, the toy gets its PropertyGroup, its
     fields in the main and advanced panels, and the operator's poll sees its requirement."""
+    from test_ui_draw import draw
+
     import blender_sdf_recon
     from blender_sdf_recon.ui import panels
-    from test_ui_draw import draw
 
     bpy = addon
     blender_sdf_recon.unregister()

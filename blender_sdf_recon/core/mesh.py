@@ -71,6 +71,22 @@ class Mesh:
         _, counts = np.unique(edges, axis=0, return_counts=True)
         return int((counts == 1).sum())
 
+    def component_count(self) -> int:
+        """Number of connected pieces (faces sharing a vertex are connected; unused vertices
+        are not counted)."""
+        if self.num_faces == 0:
+            return 0
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        f = self.faces
+        rows = np.concatenate([f[:, 0], f[:, 1]])
+        cols = np.concatenate([f[:, 1], f[:, 2]])
+        n = self.num_vertices
+        graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+        _, labels = connected_components(graph, directed=False)
+        return int(len(np.unique(labels[np.unique(f)])))
+
     def is_closed(self) -> bool:
         return self.num_faces > 0 and self.boundary_edge_count() == 0
 

@@ -52,7 +52,8 @@ class ReconstructionResult:
     def warnings(self) -> list[str]:
         """What went wrong without failing the job, for the user to read."""
         found = [self.stats.get("model_save_error"),
-                 self.stats.get("cleaning", {}).get("warning")]
+                 self.stats.get("cleaning", {}).get("warning"),
+                 self.stats.get("method_warning")]
         return [w for w in found if w]
 
 
@@ -134,7 +135,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         stats["normals"] = report
     timings["normals"] = time.perf_counter() - t0
 
-    grid = gridmod.make_grid(points, settings.resolution, settings.padding)
+    grid = (method.grid(points, settings, origin) if method.grid is not None
+            else gridmod.make_grid(points, settings.resolution, settings.padding))
     stats["grid_shape"] = list(grid.shape)
     stats["voxel_size"] = grid.spacing
     stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings)

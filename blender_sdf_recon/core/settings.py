@@ -168,4 +168,7 @@ def validate(settings: ReconstructionSettings) -> ReconstructionSettings:
         check(group, name + ".")
         if hasattr(group, "check"):
             group.check()
+    chosen = _methods.REGISTRY.get(settings.method)
+    if chosen is not None and chosen.check is not None:
+        chosen.check(settings)
     return settings

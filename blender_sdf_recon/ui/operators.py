@@ -9,7 +9,7 @@ import bpy
 from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..blender import background, objects, pipeline
+from ..blender import background, objects, pipeline, shapespace
 from ..core import jobs, methods
 from ..core import settings as S
 from ..core.errors import SDFReconError
@@ -544,6 +544,107 @@ def menu_export(self, context):
                          text="Point Cloud with Normals (.pts)")
 
 
+class _SpaceJob(_ModalJob):
+    """A Shape Space job: its finish makes at most one object, its report is the summary."""
+
+    def _report_done(self, obj, task) -> None:
+        self.report({"INFO"}, f"Shape space: {task.summary}")
+
+
+def _space_busy(cls) -> bool:
+    job = jobs.get(shapespace.JOB_KEY)
+    if job is not None and job.running:
+        cls.poll_message_set("A shape-space job is running")
+        return True
+    return False
+
+
+def _torch_missing(cls) -> bool:
+    if not preferences.torch_available():
+        cls.poll_message_set("Shape spaces need PyTorch, which is not installed in Blender's "
+                             "Python")
+        return True
+    return False
+
+
+class SDF_RECON_OT_space_collection(_SpaceJob, bpy.types.Operator):
+    """Make a shape collection from the selected mesh objects (world space, modifiers applied):
+    each normalised to the unit sphere, split into train and test"""
+
+    bl_idname = "sdf_recon.space_collection"
+    bl_label = "Collection from Selected"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if _space_busy(cls):
+            return False
+        if sum(o.type == "MESH" for o in context.selected_objects) < 2:
+            cls.poll_message_set("Select at least two mesh objects")
+            return False
+        return True
+
+    def make_task(self, context):
+        st = context.scene.sdf_recon
+        out = st.space_collection or ("//shape_collection" if bpy.data.filepath else
+                                      os.path.join(bpy.app.tempdir or "/tmp",
+                                                   "shape_collection"))
+        return shapespace.collection_from_objects(list(context.selected_objects), out)
+
+
+class SDF_RECON_OT_space_train(_SpaceJob, bpy.types.Operator):
+    """Train a shape space on the collection's training split (in the background: progress in
+    the panel and the status bar, ESC to cancel)"""
+
+    bl_idname = "sdf_recon.space_train"
+    bl_label = "Train Space"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        if _space_busy(cls) or _torch_missing(cls):
+            return False
+        if not context.scene.sdf_recon.space_collection:
+            cls.poll_message_set("Choose a shape collection folder first")
+            return False
+        return True
+
+    def make_task(self, context):
+        st = context.scene.sdf_recon
+        out = st.space_file
+        if not out:
+            prefs = preferences.get(context)
+            name = os.path.basename(os.path.normpath(bpy.path.abspath(st.space_collection)))
+            out = pipeline.default_model_path(f"{name}_space",
+                                              prefs.model_dir if prefs is not None else "")
+        return shapespace.training(st.space_collection, out, st.space_model, st.space_preset,
+                                   st.space_epochs)
+
+
+class SDF_RECON_OT_space_interpolate(_SpaceJob, bpy.types.Operator):
+    """Mesh the shapes between two training shapes of the space: one object per step in a new
+    collection, each shown on its own frame (play the animation)"""
+
+    bl_idname = "sdf_recon.space_interpolate"
+    bl_label = "Interpolate"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        if _space_busy(cls) or _torch_missing(cls):
+            return False
+        st = context.scene.sdf_recon
+        if not st.space_file or not st.interp_from or not st.interp_to:
+            cls.poll_message_set("Choose a space and the two shapes to go between")
+            return False
+        return True
+
+    def make_task(self, context):
+        st = context.scene.sdf_recon
+        return shapespace.interpolation(st.space_file, st.interp_from, st.interp_to,
+                                        st.interp_steps, st.interp_resolution)
+
+
 class SDF_RECON_FH_pts(bpy.types.FileHandler):
     bl_idname = "SDF_RECON_FH_pts"
     bl_label = "Point Cloud with Normals"
@@ -558,4 +659,5 @@ class SDF_RECON_FH_pts(bpy.types.FileHandler):
 CLASSES = [SDF_RECON_OT_import_pts, SDF_RECON_OT_export_pts, SDF_RECON_OT_reconstruct,
            SDF_RECON_OT_remesh, SDF_RECON_OT_estimate_normals, SDF_RECON_OT_repair_normals,
            SDF_RECON_OT_evaluate, SDF_RECON_OT_use_result_settings,
-           SDF_RECON_OT_render_comparison, SDF_RECON_OT_cancel, SDF_RECON_FH_pts]
+           SDF_RECON_OT_render_comparison, SDF_RECON_OT_cancel, SDF_RECON_OT_space_collection,
+           SDF_RECON_OT_space_train, SDF_RECON_OT_space_interpolate, SDF_RECON_FH_pts]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import bpy
 
-from ..blender import pipeline
+from ..blender import pipeline, shapespace
 from ..core import jobs, methods
 from ..core import settings as S
 from . import operators, preferences, properties
@@ -284,4 +284,38 @@ def draw_status(self, context):
                  text=f"{job.key}: {100 * state.fraction:.0f}% {state.phase}")
 
 
-CLASSES = [SDF_RECON_PT_main, SDF_RECON_PT_advanced, SDF_RECON_PT_result, SDF_RECON_PT_evaluate]
+class SDF_RECON_PT_space(_SubPanel, bpy.types.Panel):
+    """Learned shape spaces: a collection, a trained space, interpolation; the Prior method
+    reconstructs with the space."""
+
+    bl_label = "Shape Space"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.split_layout()
+        st = context.scene.sdf_recon
+        layout.prop(st, "space_collection")
+        layout.operator(operators.SDF_RECON_OT_space_collection.bl_idname,
+                        icon="OUTLINER_COLLECTION")
+        layout.prop(st, "space_model")
+        layout.prop(st, "space_preset")
+        layout.prop(st, "space_epochs")
+        layout.prop(st, "space_file")
+        job = jobs.get(shapespace.JOB_KEY)
+        if job is not None and job.running:
+            draw_job(layout.column(), job)
+            return
+        layout.operator(operators.SDF_RECON_OT_space_train.bl_idname, icon="PLAY")
+        col = layout.column(align=True)
+        col.prop(st, "interp_from")
+        col.prop(st, "interp_to")
+        col.prop(st, "interp_steps")
+        col.prop(st, "interp_resolution")
+        layout.operator(operators.SDF_RECON_OT_space_interpolate.bl_idname,
+                        icon="RENDER_ANIMATION")
+        if st.space_file and st.method != "prior":
+            layout.label(text="Reconstruct with it: Method Prior", icon="INFO")
+
+
+CLASSES = [SDF_RECON_PT_main, SDF_RECON_PT_advanced, SDF_RECON_PT_result, SDF_RECON_PT_evaluate,
+           SDF_RECON_PT_space]

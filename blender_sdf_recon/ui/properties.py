@@ -119,6 +119,18 @@ def _group_class(method):
                  "sdf_recon_method": method.id})
 
 
+_SPACE_ITEMS: list = []
+
+
+def _space_models():
+    """The enum items of the registered shape-space models (kept alive: Blender needs the
+    strings of a dynamic enum to outlive the call)."""
+    from ..core import spaces
+
+    _SPACE_ITEMS[:] = [(m.id, m.label, m.description) for m in spaces.REGISTRY.values()]
+    return _SPACE_ITEMS
+
+
 def _is_mesh(self, obj):
     return obj.type == "MESH"
 
@@ -160,6 +172,34 @@ _top.update({
                                          ("CYCLES", "Cycles", "Path traced on the CPU")]),
     "figure_cell_size": IntProperty(name="Cell Size", default=400, min=64, max=2048,
                                     subtype="PIXEL"),
+    "space_collection": StringProperty(
+        name="Collection", subtype="DIR_PATH", default="",
+        description="A shape collection folder (collection.json and its meshes): made from "
+                    "the selected objects, or by 'collection generate' / 'collection import'"),
+    "space_file": StringProperty(
+        name="Space", subtype="FILE_PATH", default="",
+        description="The shape-space file: written by Train, read by Interpolate (and by the "
+                    "Prior method)"),
+    "space_model": EnumProperty(
+        name="Model", default=0,
+        items=lambda self, context: _space_models(),
+        description="The kind of shape space to train"),
+    "space_preset": EnumProperty(
+        name="Preset", default="fast",
+        items=[("fast", "Fast", "Sized for a laptop's CPU: minutes"),
+               ("reference", "Reference", "The paper's hyperparameters (hours to days on a "
+                                          "CPU)")],
+        description="The training recipe"),
+    "space_epochs": IntProperty(name="Epochs", default=0, min=0, max=100000,
+                                description="Passes over the collection; 0: the preset's"),
+    "interp_from": StringProperty(name="From", default="",
+                                  description="A training shape of the space, by name"),
+    "interp_to": StringProperty(name="To", default="",
+                                description="Another training shape of the space"),
+    "interp_steps": IntProperty(name="Steps", default=8, min=2, max=1000,
+                                description="Meshes, the endpoints included (one per frame)"),
+    "interp_resolution": IntProperty(name="Resolution", default=96, min=16, max=512,
+                                     description="Extraction grid of each step"),
     "remesh_resolution": IntProperty(
         name="Re-mesh Resolution", default=256, min=8, max=2048,
         description="Resolution for re-extracting a Neural result from its saved decoder"),

@@ -26,6 +26,7 @@ BUILTIN = (
     "tangent",
     "neural",
     "poisson",
+    "prior",
 )
 
 #: the common phases every run goes through around a method's own
@@ -82,6 +83,13 @@ class Method:
     #: settings fields that only mean something with this method (files it reads or writes):
     #: the CLI refuses them with another method rather than ignoring them
     exclusive: tuple = ()
+    #: (settings) -> None: raise SDFReconError for settings this method cannot run with (run
+    #: by ``settings.validate`` when the method is the chosen one)
+    check: Callable | None = None
+    #: (points, settings, origin) -> Grid: the extraction grid, for a method whose surface may leave
+    #: the points' bounding box (a learned prior completing a partial scan); None: the box of
+    #: the points plus ``settings.padding``
+    grid: Callable | None = None
     #: named presets of the method's settings ({name: {field: value}}), with a ``preset``
     #: field in the settings; editing a value in the panel switches to "custom"
     presets: dict = field(default_factory=dict)

@@ -1,0 +1,130 @@
+"""Prior: reconstruct with a learned shape space (``space train``): optimise a latent code with
+the space's decoder frozen so its zero set passes through the points (normals optional), then
+mesh that code's field. The space fills in what the cloud lacks (a sparse or partial scan),
+within the kind of shapes it was trained on; the fit residual says how far the cloud is from
+that kind (implementations: ``core/spaces/``)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SDFReconError
+from ..spec import spec
+from . import Method, Prepared
+
+FRAMES = [
+    ("fit", "Fit to sphere", "Scale the cloud's bounding box into the space's unit sphere, as "
+                             "the collection's shapes were (for complete clouds in any "
+                             "coordinates)"),
+    ("space", "Space's frame", "The cloud already lies in the space's frame, like the "
+                               "collection's shapes (for partial scans, whose bounding box "
+                               "is not the shape's)"),
+]
+
+#: mean |SDF| at the points (unit-sphere units) above which the report warns that the cloud
+#: is far from the space: about 2% of the shapes' radius, several times what clouds of shapes
+#: like the training ones leave (docs/benchmarks.md, shape spaces)
+RESIDUAL_WARNING = 0.02
+
+
+@dataclass
+class PriorSettings:
+    space: str = spec("", "The shape-space file to reconstruct with (made by 'space train' or "
+                      "the Shape Space panel)", label="Space", subtype="FILE_PATH",
+                      cli="--space")
+    iterations: int = spec(400, "Optimisation steps of the latent code", min=1, max=100000,
+                           label="Fit Iterations")
+    frame: str = spec("fit", "How the cloud is placed in the space's frame", choices=FRAMES,
+                      label="Frame")
+    use_normals: bool = spec(True, "Fit the normals too where the cloud has them (off: "
+                             "positions only)", label="Use Normals", advanced=True)
+    device: str = spec("cpu", "Where the code is fitted and the decoder evaluated",
+                       choices=[("cpu", "CPU", "The processor"),
+                                ("cuda", "CUDA", "An NVIDIA GPU (a CUDA build of torch)"),
+                                ("auto", "Automatic", "CUDA where there is one, else CPU")],
+                       ui=False, cli="--prior-device", label="Device")
+
+
+def frame(points: np.ndarray, settings, origin=None) -> tuple[np.ndarray, float]:
+    """(centre, scale) with unit-sphere coordinates u = (local - centre) / scale."""
+    if settings.prior.frame == "space":
+        origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+        return -origin, 1.0
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    scale = float(np.linalg.norm(points - centre, axis=1).max())
+    return centre, scale if scale > 0 else 1.0
+
+
+def check(settings) -> None:
+    """Refuse a run without a space file before any work is done."""
+    if not settings.prior.space:
+        raise SDFReconError("the Prior method needs a shape space: give --space FILE (made by "
+                            "'space train'), or choose one in the panel.")
+
+
+def make_grid(points, settings, origin):
+    """The grid covers the space's unit sphere (where the completed shape can be), padded."""
+    from ..grid import make_grid as make
+
+    centre, scale = frame(points, settings, origin)
+    r = scale * (1.0 + settings.padding)
+    return make(np.stack([centre - r, centre + r]), settings.resolution, 0.0)
+
+
+def prepare(job) -> Prepared:
+    from .. import spaces
+
+    ps = job.settings.prior
+    t0 = time.perf_counter()
+    job.progress.update("loading", 0.0)
+    model, space = spaces.load(ps.space, ps.device)
+    t_load = time.perf_counter() - t0
+    centre, scale = frame(job.points, job.settings, job.origin)
+    unit = (job.points - centre) / scale
+    normals = job.normals if ps.use_normals else None
+    t0 = time.perf_counter()
+    job.progress.update("fitting", 0.0)
+    code, info = model.fit(space, unit, normals, iterations=ps.iterations,
+                           progress=job.progress, seed=job.settings.seed)
+    t_fit = time.perf_counter() - t0
+    inner = model.field(space, code, progress=job.progress)
+
+    def field(q):
+        values, ok = inner((np.asarray(q, dtype=np.float64) - centre) / scale)
+        return (values * scale).astype(np.float32), ok
+
+    residual = float(info.get("residual", float("nan")))
+    stats = {"prior": {"space": str(ps.space), "kind": model.id, "residual": residual,
+                       "residual_median": info.get("residual_median"),
+                       "nearest": info.get("nearest"),
+                       "nearest_distance": info.get("nearest_distance"),
+                       "iterations": info.get("iterations"), "frame": ps.frame,
+                       "centre": [float(v) for v in centre], "scale": scale,
+                       "code": [float(v) for v in np.asarray(code).ravel()]}}
+    if not residual <= RESIDUAL_WARNING:
+        stats["method_warning"] = (
+            f"the cloud is far from the shape space: the fitted surface misses the points by "
+            f"{residual:.3f} of the shapes' radius on average (shapes like the training ones "
+            f"stay under {RESIDUAL_WARNING}); the mesh shows the nearest shape the space knows")
+    return Prepared(field=field, stats=stats, timings={"load_space": t_load, "fit": t_fit})
+
+
+def memory(n_points: int, grid_bytes: int, settings) -> dict:
+    from .neural import TORCH_BYTES
+
+    return {"grid": grid_bytes + TORCH_BYTES}
+
+
+METHOD = Method(
+    id="prior", label="Prior",
+    description="Fit a learned shape space (DeepSDF auto-decoder) to the points: completes "
+                "sparse and partial scans (needs torch and a space file)",
+    settings=PriorSettings, prepare=prepare, memory=memory, requires=("torch",),
+    needs_normals=False, grid=make_grid, check=check, exclusive=("space",),
+    phases={"cleaning": 0.02, "normals": 0.02, "loading": 0.03, "fitting": 0.6,
+            "evaluating grid": 0.3, "meshing": 0.03},
+)

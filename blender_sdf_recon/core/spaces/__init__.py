@@ -1,0 +1,128 @@
+"""Shape-space models, as plug-ins (the counterpart of :mod:`..methods` for models learned from
+a collection of shapes).
+
+A model is one module here defining ``MODEL = SpaceModel(...)``: its id (also the ``kind``
+its files carry), label and description, its settings dataclass and presets (``space train``'s
+options come from them), the modules it needs, and four functions: ``train(collection,
+settings, progress)`` (returns the trained space, which has ``save(path)``), ``load(path,
+device)``, ``fit(space, points, normals, iterations, progress)`` -> ``(code, info)`` (points
+and normals in the space's unit-sphere frame; ``info["residual"]`` the mean |SDF| at the
+points) and ``field(space, code, progress)`` (an extraction field in the unit-sphere frame).
+Adding a model is one module, one line in :data:`BUILTIN`, its tests.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import ModelFileError, SDFReconError
+
+BUILTIN = (
+    "deepsdf",
+)
+
+
+@dataclass(frozen=True)
+class SpaceModel:
+    id: str
+    label: str
+    description: str
+    settings: type
+    train: Callable
+    load: Callable
+    fit: Callable
+    field: Callable
+    presets: dict = field(default_factory=dict)
+    requires: tuple = ("torch",)
+    #: (settings, n_shapes) -> bytes training needs at its peak (beside the samples)
+    memory: Callable | None = None
+
+    def missing(self) -> list[str]:
+        return [m for m in self.requires if importlib.util.find_spec(m) is None]
+
+    def preset(self, name: str, **overrides):
+        """Checked settings holding preset ``name``'s values, then ``overrides``."""
+        if name not in self.presets and name != "custom":
+            raise SDFReconError(f"unknown {self.label} preset '{name}'; choose one of "
+                                f"{', '.join([*self.presets, 'custom'])}.")
+        values = dict(self.presets.get(name, self.presets.get("fast", {})))
+        values.update(overrides)
+        values.setdefault("preset", name)
+        made = self.settings(**values)
+        check = getattr(made, "check", None)
+        return check() or made if check is not None else made
+
+
+REGISTRY: dict[str, SpaceModel] = {}
+
+
+def register(model: SpaceModel) -> SpaceModel:
+    REGISTRY[model.id] = model
+    return model
+
+
+def unregister(model_id: str) -> None:
+    REGISTRY.pop(model_id, None)
+
+
+def get(model_id: str) -> SpaceModel:
+    try:
+        return REGISTRY[model_id]
+    except KeyError:
+        raise SDFReconError(f"unknown shape-space model '{model_id}'; choose one of "
+                            f"{', '.join(REGISTRY)}.") from None
+
+
+def kind_of(path) -> str:
+    """The model kind a space file declares (without building anything from it)."""
+    from .. import modelfile
+
+    p = Path(path)
+    meta, _ = modelfile.read(p)
+    kind = meta.get("kind") if isinstance(meta, dict) else None
+    if not isinstance(kind, str) or kind not in REGISTRY:
+        known = ", ".join(REGISTRY)
+        raise ModelFileError(f"{p.name} is not a shape space this version can read (kind "
+                             f"{kind!r}; known: {known}). Train one with 'space train'.")
+    return kind
+
+
+def load(path, device: str = "cpu"):
+    """Load any registered kind of space file; returns ``(model record, space)``."""
+    p = Path(path)
+    if not p.is_file():
+        raise SDFReconError(f"no shape-space file at {p}. Train one with 'python -m "
+                            "blender_sdf_recon space train DIR --out FILE'.")
+    model = get(kind_of(p))
+    missing = model.missing()
+    if missing:
+        raise SDFReconError(f"{model.label} spaces need {', '.join(missing)}, which is not "
+                            "installed in this Python.")
+    return model, model.load(p, device)
+
+
+def unit_grid(resolution: int, padding: float = 0.05):
+    """The extraction grid over the unit sphere's cube, ``padding`` beyond it on every side."""
+    import numpy as np
+
+    from ..grid import make_grid
+
+    r = 1.0 + padding
+    return make_grid(np.array([[-r, -r, -r], [r, r, r]]), resolution, 0.0)
+
+
+def mesh_of(model: SpaceModel, space, code, resolution: int = 128, progress=None):
+    """The surface of latent ``code`` in the space's unit-sphere frame (adaptive extraction)."""
+    from ..extract import extract_surface
+
+    mesh, _ = extract_surface(model.field(space, code, progress=progress),
+                              unit_grid(resolution), adaptive=True, progress=progress)
+    return mesh
+
+
+for _name in BUILTIN:
+    register(importlib.import_module(f"{__name__}.{_name}").MODEL)

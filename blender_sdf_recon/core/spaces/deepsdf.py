@@ -1,0 +1,42 @@
+"""DeepSDF's auto-decoder (Park et al. 2019) as a shape-space model (implementation:
+``core/autodecoder.py``)."""
+
+from __future__ import annotations
+
+from ..autodecoder import DEEPSDF_PRESETS, DeepSDFSettings
+from . import SpaceModel
+
+
+def train(collection, settings, progress=None, log=None):
+    from .. import autodecoder
+    from .. import collection as collection_mod
+
+    names = list(collection.train)
+    by_name = collection_mod.samples(collection, names, progress=progress)
+    return autodecoder.train_space([by_name[n] for n in names], names, settings,
+                                   progress=progress, log=log)
+
+
+def load(path, device="cpu"):
+    from ..autodecoder import Space
+
+    return Space.load(path, device)
+
+
+def fit(space, points, normals=None, iterations=400, progress=None, seed=0):
+    from ..autodecoder import fit_code
+
+    return fit_code(space, points, normals, iterations=iterations, seed=seed,
+                    progress=progress)
+
+
+def field(space, code, progress=None):
+    return space.field(code, progress=progress)
+
+
+MODEL = SpaceModel(
+    id="deepsdf", label="DeepSDF",
+    description="Auto-decoder: one decoder and one latent code per shape (Park et al. 2019)",
+    settings=DeepSDFSettings, presets=DEEPSDF_PRESETS, train=train, load=load, fit=fit,
+    field=field,
+)

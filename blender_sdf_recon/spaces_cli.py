@@ -1,0 +1,330 @@
+"""The shape-space commands of ``python -m blender_sdf_recon``::
+
+    collection generate --family sofa --count 96 --seed 0 --out DIR
+    collection import SRC --out DIR
+    space train DIR --model deepsdf --preset fast --out space.safetensors
+    space interpolate space.safetensors --from A --to B --steps 8 --out DIR
+    space info space.safetensors
+    evaluate-set GEN_DIR --reference REF_DIR --json
+
+``space train`` also runs under ``torchrun --nproc-per-node N -m blender_sdf_recon space train
+...``: the shapes are sharded by rank, rank 0 writes the file and prints the summary.
+Errors surface as one ``error:`` line through ``cli.main``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from importlib import import_module
+from pathlib import Path
+
+_pkg = __package__
+core = import_module(_pkg + ".core")
+
+
+def _echo(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _progress(ns):
+    rank = int(os.environ.get("RANK", "0") or 0)
+    return core.Progress(echo=None if ns.quiet or rank != 0 else _echo)
+
+
+def _flag(name: str, meta) -> str:
+    return meta.get("cli") or "--" + name.replace("_", "-")
+
+
+# -- collection --------------------------------------------------------------------------------
+
+
+def cmd_collection_generate(ns) -> int:
+    collection = import_module(_pkg + ".core.collection")
+    t0 = time.perf_counter()
+    coll = collection.generate(ns.family, ns.count, ns.seed, ns.out,
+                               test_fraction=ns.test_fraction, progress=_progress(ns),
+                               overwrite=ns.overwrite, **({"resolution": ns.resolution}
+                                                          if ns.resolution else {}))
+    return _print_collection(ns, coll, time.perf_counter() - t0)
+
+
+def cmd_collection_import(ns) -> int:
+    collection = import_module(_pkg + ".core.collection")
+    t0 = time.perf_counter()
+    coll = collection.import_folder(ns.source, ns.out, test_fraction=ns.test_fraction,
+                                    seed=ns.seed, progress=_progress(ns),
+                                    overwrite=ns.overwrite)
+    return _print_collection(ns, coll, time.perf_counter() - t0)
+
+
+def _print_collection(ns, coll, seconds: float) -> int:
+    summary = {"out": str(ns.out), "shapes": len(coll), "train": len(coll.train),
+               "test": len(coll.test), "source": coll.source, "family": coll.family,
+               "seconds": round(seconds, 3)}
+    if ns.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{ns.out}: {len(coll)} shapes ({len(coll.train)} train, {len(coll.test)} test) "
+              f"in {seconds:.1f} s")
+    return 0
+
+
+# -- space -------------------------------------------------------------------------------------
+
+
+def _model_options(parser: argparse.ArgumentParser) -> None:
+    """One option per settings field of every registered space model (defaults None: only
+    what is given overrides the preset)."""
+    spaces = import_module(_pkg + ".core.spaces")
+    S = import_module(_pkg + ".core.settings")
+    seen: set[str] = {"--out", "--model", "--json", "--quiet", "--epochs", "--seed",
+                      "--device", "--preset", "--threads"}
+    for model in spaces.REGISTRY.values():
+        group = parser.add_argument_group(f"{model.id} options")
+        for f, meta in S.iter_fields(model.settings):
+            flag = _flag(f.name, meta)
+            if flag in seen:
+                continue
+            seen.add(flag)
+            help_text = f"{meta.get('help', '')} (default: {f.default!r})".replace("%", "%%")
+            kwargs = {"dest": f"model.{f.name}", "default": None, "help": help_text}
+            if isinstance(f.default, bool):
+                kwargs["action"] = argparse.BooleanOptionalAction
+            elif meta.get("choices"):
+                kwargs["choices"] = [c[0] for c in meta["choices"]]
+            else:
+                kwargs["type"] = type(f.default)
+                kwargs["metavar"] = f.name.upper()
+            group.add_argument(flag, **kwargs)
+
+
+def space_settings(ns):
+    """The chosen model's settings: its preset, then every option given."""
+    spaces = import_module(_pkg + ".core.spaces")
+    model = spaces.get(ns.model)
+    given = {k[len("model."):]: v for k, v in vars(ns).items()
+             if k.startswith("model.") and v is not None}
+    for name in ("epochs", "seed", "device", "threads"):
+        if getattr(ns, name, None) is not None:
+            given[name] = getattr(ns, name)
+    known = {f for f in model.settings.__dataclass_fields__}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise core.SDFReconError(f"{', '.join('--' + u.replace('_', '-') for u in unknown)} "
+                                 f"do not apply to --model {model.id}.")
+    return model, model.preset(ns.preset, **given)
+
+
+def cmd_space_train(ns) -> int:
+    collection = import_module(_pkg + ".core.collection")
+    pointio = import_module(_pkg + ".core.pointio")
+    model, settings = space_settings(ns)
+    missing = model.missing()
+    if missing:
+        raise core.SDFReconError(f"{model.label} needs {', '.join(missing)}, which is not "
+                                 "installed in this Python.")
+    out = pointio.check_output(ns.out, (".safetensors", ".pt"))
+    coll = collection.load(ns.collection)
+    if not coll.train:
+        raise core.SDFReconError(f"the collection {ns.collection} has no training shapes.")
+    t0 = time.perf_counter()
+    space = model.train(coll, settings, progress=_progress(ns))
+    seconds = time.perf_counter() - t0
+    if int(os.environ.get("RANK", "0") or 0) != 0:
+        return 0  # one checkpoint, written by rank 0
+    space.save(out)
+    history = getattr(space, "history", {}) or {}
+    summary = {"out": str(out), "model": model.id, "shapes": len(coll.train),
+               "seconds": round(seconds, 2), "preset": settings.preset,
+               "final_loss": (history.get("epoch_loss") or [None])[-1],
+               "world_size": history.get("world_size", 1)}
+    if ns.json:
+        print(json.dumps(summary, default=float))
+    else:
+        loss = summary["final_loss"]
+        print(f"{out}: {model.label} space of {len(coll.train)} shapes in {seconds:.1f} s"
+              + (f", final loss {loss:.5f}" if loss is not None else ""))
+    return 0
+
+
+def _code_for(model, space, what: str, ns, progress):
+    """A latent code: a training shape's by name, or one fitted to a point-cloud file."""
+    if what in getattr(space, "names", []):
+        return space.code(what), {"source": "training shape", "name": what}
+    path = Path(what)
+    if not path.is_file():
+        names = ", ".join(list(space.names)[:5])
+        raise core.SDFReconError(f"'{what}' is neither a training shape of this space (e.g. "
+                                 f"{names}) nor a point-cloud file.")
+    cloud = core.read_points(path, require_normals=False)
+    points = cloud.points
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    import numpy as np
+
+    scale = float(np.linalg.norm(points - centre, axis=1).max()) or 1.0
+    if ns.frame == "space":
+        centre, scale = np.zeros(3), 1.0
+    code, info = model.fit(space, (points - centre) / scale, cloud.normals,
+                           iterations=ns.iterations, progress=progress)
+    return code, {"source": str(path), "residual": info.get("residual")}
+
+
+def cmd_space_interpolate(ns) -> int:
+    spaces = import_module(_pkg + ".core.spaces")
+    autodecoder = import_module(_pkg + ".core.autodecoder")
+    if ns.steps < 2 or ns.steps > 1000:
+        raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
+                                 "included).")
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = _progress(ns)
+    model, space = spaces.load(ns.space, ns.device)
+    code_a, info_a = _code_for(model, space, ns.source, ns, progress)
+    code_b, info_b = _code_for(model, space, ns.target, ns, progress)
+    codes = autodecoder.interpolate(code_a, code_b, ns.steps)
+    rows = []
+    for i, code in enumerate(codes):
+        progress.update("meshing", i / len(codes), detail=f"step {i + 1}/{len(codes)}")
+        mesh = spaces.mesh_of(model, space, code, ns.resolution,
+                              progress=import_module(_pkg + ".core.progress").CheckOnly(progress))
+        path = out / f"step_{i:03d}.ply"
+        core.write_mesh(path, mesh)
+        rows.append({"step": i, "t": i / (len(codes) - 1), "file": str(path),
+                     "faces": mesh.num_faces, "components": mesh.component_count(),
+                     "closed": mesh.is_closed()})
+    summary = {"out": str(out), "from": info_a, "to": info_b, "steps": rows,
+               "single_closed_component": sum(r["components"] == 1 and r["closed"]
+                                              for r in rows)}
+    (out / "interpolation.json").write_text(json.dumps(summary, indent=1, default=float))
+    if ns.json:
+        print(json.dumps(summary, default=float))
+    else:
+        for r in rows:
+            print(f"{r['file']}: t={r['t']:.3f}, {r['faces']:,} faces, {r['components']} "
+                  f"component(s){'' if r['closed'] else ', open'}")
+        print(f"{summary['single_closed_component']} of {len(rows)} steps are one closed "
+              "component")
+    return 0
+
+
+def cmd_space_info(ns) -> int:
+    spaces = import_module(_pkg + ".core.spaces")
+    from dataclasses import asdict
+
+    model, space = spaces.load(ns.space, "cpu")
+    info = {"kind": model.id, "shapes": len(space.names), "names": list(space.names),
+            "settings": asdict(space.settings),
+            "history": {k: v for k, v in (space.history or {}).items() if k != "epoch_loss"}}
+    if ns.json:
+        print(json.dumps(info, default=float))
+    else:
+        print(f"{ns.space}: {model.label} space of {len(space.names)} shapes "
+              f"(latent {space.settings.latent_dim}, preset {space.settings.preset})")
+    return 0
+
+
+# -- evaluate-set ------------------------------------------------------------------------------
+
+
+def cmd_evaluate_set(ns) -> int:
+    setmetrics = import_module(_pkg + ".core.setmetrics")
+    result = setmetrics.evaluate_dirs(ns.generated, ns.reference, samples=ns.samples,
+                                      seed=ns.seed, progress=_progress(ns))
+    if ns.json:
+        print(json.dumps(result, default=lambda v: v if not isinstance(v, Path) else str(v)))
+    else:
+        print(setmetrics.format_table(result))
+    return 0
+
+
+def add_parsers(sub) -> None:
+    spaces = import_module(_pkg + ".core.spaces")
+    families = import_module(_pkg + ".core.families")
+    col = sub.add_parser("collection", help="make a shape collection (for shape spaces)",
+                         description="A collection: closed meshes normalised to the unit "
+                                     "sphere with a fixed train/test split and a manifest, "
+                                     "collection.json.")
+    csub = col.add_subparsers(dest="collection_command", required=True, metavar="ACTION")
+    gen = csub.add_parser("generate", help="procedural shapes of a built-in family")
+    gen.add_argument("--family", required=True, choices=list(families.FAMILIES))
+    gen.add_argument("--count", type=int, required=True, help="number of shapes")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the family's parameters and "
+                     "of the split (default: 0)")
+    gen.add_argument("--resolution", type=int, default=None, help="marching-cubes grid of each "
+                     "shape (default: the family's)")
+    imp = csub.add_parser("import", help="a folder of your meshes (.ply .obj .stl .off)")
+    imp.add_argument("source", help="folder of meshes")
+    imp.add_argument("--seed", type=int, default=0, help="seed of the split (default: 0)")
+    for p, func in ((gen, cmd_collection_generate), (imp, cmd_collection_import)):
+        p.add_argument("--out", "-o", required=True, help="the collection folder to write")
+        p.add_argument("--test-fraction", type=float, default=0.2,
+                       help="share of shapes held out for testing (default: 0.2)")
+        p.add_argument("--overwrite", action="store_true", help="replace a collection there")
+        p.add_argument("--json", action="store_true", help="print a JSON summary")
+        p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+        p.set_defaults(func=func)
+
+    sp = sub.add_parser("space", help="train and use learned shape spaces",
+                        description="Shape spaces learned from a collection: train one, "
+                                    "interpolate between shapes; reconstruct with one through "
+                                    "'reconstruct --method prior --space FILE'.")
+    ssub = sp.add_subparsers(dest="space_command", required=True, metavar="ACTION")
+    tr = ssub.add_parser("train", help="train a space on a collection's training split")
+    tr.add_argument("collection", help="the collection folder")
+    tr.add_argument("--model", default="deepsdf", choices=list(spaces.REGISTRY),
+                    help="the kind of space (default: deepsdf)")
+    tr.add_argument("--preset", default="fast", help="the model's recipe: fast, reference or "
+                    "custom (default: fast)")
+    tr.add_argument("--out", "-o", required=True, help="the space file (.safetensors)")
+    tr.add_argument("--epochs", type=int, default=None, help="passes over the collection")
+    tr.add_argument("--seed", type=int, default=None, help="random seed")
+    tr.add_argument("--device", default=None, choices=["cpu", "cuda", "mps", "auto"],
+                    help="where to train (default: cpu)")
+    tr.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    tr.add_argument("--json", action="store_true", help="print a JSON summary")
+    tr.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    _model_options(tr)
+    tr.set_defaults(func=cmd_space_train)
+
+    it = ssub.add_parser("interpolate", help="meshes along the line between two shapes' codes")
+    it.add_argument("space", help="the space file")
+    it.add_argument("--from", dest="source", required=True, help="a training shape's name, or "
+                    "a point cloud (fitted first)")
+    it.add_argument("--to", dest="target", required=True, help="likewise")
+    it.add_argument("--steps", type=int, default=8, help="meshes, the endpoints included "
+                    "(default: 8)")
+    it.add_argument("--out", "-o", required=True, help="folder for step_000.ply ...")
+    it.add_argument("--resolution", type=int, default=128, help="extraction grid (default: "
+                    "128)")
+    it.add_argument("--iterations", type=int, default=400, help="code fitting steps for a "
+                    "cloud (default: 400)")
+    it.add_argument("--frame", default="fit", choices=["fit", "space"], help="how a cloud is "
+                    "placed in the space (default: fit its box to the unit sphere)")
+    it.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
+    it.add_argument("--json", action="store_true", help="print a JSON summary")
+    it.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    it.set_defaults(func=cmd_space_interpolate)
+
+    info = ssub.add_parser("info", help="what a space file holds")
+    info.add_argument("space")
+    info.add_argument("--json", action="store_true")
+    info.set_defaults(func=cmd_space_info)
+
+    es = sub.add_parser("evaluate-set", help="COV, MMD and 1-NNA of a set of meshes against a "
+                        "reference set",
+                        description="Coverage, minimum matching distance and 1-nearest-"
+                                    "neighbour accuracy over Chamfer-L1 and -L2 (the IM-NET / "
+                                    "latent-GAN protocol without light-field descriptors). A "
+                                    "folder with a collection.json contributes its test split.")
+    es.add_argument("generated", help="folder of generated or reconstructed meshes")
+    es.add_argument("--reference", required=True, help="folder of reference meshes")
+    es.add_argument("--samples", type=int, default=2048, help="points per mesh (default: 2048)")
+    es.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
+    es.add_argument("--json", action="store_true", help="print one JSON object")
+    es.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    es.set_defaults(func=cmd_evaluate_set)

@@ -1,0 +1,134 @@
+"""Shape spaces end to end through the CLI: a generated collection, a DeepSDF space trained on
+it, reconstruction with the prior (sparse and partial clouds), interpolation, set metrics, and
+clear errors for what a user can get wrong."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from blender_sdf_recon import cli, core
+from blender_sdf_recon.core import collection, metrics, spaces
+from blender_sdf_recon.core.mesh import sample_surface
+
+torch = pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """4 sofas (3 train, 1 test) and a small space trained on them for a few epochs."""
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("space")
+    coll_dir = root / "coll"
+    assert cli.main(["collection", "generate", "--family", "sofa", "--count", "4", "--seed",
+                     "3", "--test-fraction", "0.25", "--resolution", "64", "--out",
+                     str(coll_dir), "--quiet"]) == 0
+    space = root / "space.safetensors"
+    assert cli.main(["space", "train", str(coll_dir), "--out", str(space), "--epochs", "150",
+                     "--latent-dim", "16", "--hidden-dim", "96", "--num-layers", "4",
+                     "--skip-layer", "2", "--samples-per-shape", "1024",
+                     "--shapes-per-batch", "3", "--threads", "1", "--quiet"]) == 0
+    return coll_dir, space
+
+
+def _cloud(tmp_path, mesh, n, seed=0, keep=None):
+    p, nrm = sample_surface(mesh, n, seed=seed)
+    if keep is not None:
+        p, nrm = p[keep(p)], nrm[keep(p)]
+    path = tmp_path / f"cloud{seed}.pts"
+    core.write_points(path, p, nrm)
+    return path
+
+
+@pytest.mark.slow
+def test_prior_reconstructs_a_training_shape_better_than_another_shape(trained, tmp_path,
+                                                                        capsys):
+    coll_dir, space = trained
+    coll = collection.load(coll_dir)
+    name = coll.train[0]
+    mesh = coll.mesh(name)
+    src = _cloud(tmp_path, mesh, 300, seed=1)
+    out = tmp_path / "prior.ply"
+    capsys.readouterr()
+    assert cli.main(["reconstruct", str(src), "--method", "prior", "--space", str(space),
+                     "--frame", "space", "--iterations", "150", "--resolution", "48",
+                     "--out", str(out), "--json", "--quiet"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["prior"]["residual"] < 0.05 and report["prior"]["nearest"] in coll.train
+    result = core.read_mesh(out)
+    own = metrics.evaluate(result, mesh, samples=20000, emd_samples=0)["chamfer_l1"]
+    others = [metrics.evaluate(result, coll.mesh(o), samples=20000, emd_samples=0)
+              ["chamfer_l1"] for o in coll.train[1:]]
+    assert own < min(others), (own, others)
+
+
+@pytest.mark.slow
+def test_interpolation_endpoints_are_the_training_shapes(trained, tmp_path, capsys):
+    coll_dir, space = trained
+    coll = collection.load(coll_dir)
+    a, b = coll.train[0], coll.train[1]
+    out = tmp_path / "interp"
+    capsys.readouterr()
+    assert cli.main(["space", "interpolate", str(space), "--from", a, "--to", b, "--steps",
+                     "3", "--resolution", "40", "--out", str(out), "--json", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [r["step"] for r in summary["steps"]] == [0, 1, 2]
+    model, sp = spaces.load(space)
+    first = spaces.mesh_of(model, sp, sp.code(a), 40)
+    step0 = core.read_mesh(out / "step_000.ply")
+    assert np.allclose(np.sort(first.vertices, axis=0), np.sort(step0.vertices, axis=0),
+                       atol=1e-5)
+    assert json.loads((out / "interpolation.json").read_text())["steps"][2]["t"] == 1.0
+
+
+@pytest.mark.slow
+def test_evaluate_set_of_a_collection_against_itself(trained, capsys):
+    coll_dir, _ = trained
+    capsys.readouterr()
+    assert cli.main(["evaluate-set", str(coll_dir), "--reference", str(coll_dir), "--samples",
+                     "256", "--json", "--quiet"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["cov_l1"] == 1.0 and result["samples"] == 256
+
+
+@pytest.mark.slow
+def test_space_info_and_damaged_files(trained, tmp_path, capsys):
+    coll_dir, space = trained
+    capsys.readouterr()
+    assert cli.main(["space", "info", str(space), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["kind"] == "deepsdf" and info["shapes"] == 3
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(space.read_bytes()[:200])
+    src = _cloud(tmp_path, collection.load(coll_dir).mesh(info["names"][0]), 100)
+    assert cli.main(["reconstruct", str(src), "--method", "prior", "--space", str(bad),
+                     "--out", str(tmp_path / "x.ply")]) == 1
+    assert "bad.safetensors" in capsys.readouterr().err
+    assert not (tmp_path / "x.ply").exists()
+
+
+def test_prior_without_a_space_is_refused_before_any_work(tmp_path, capsys, sphere_cloud):
+    p, n = sphere_cloud
+    src = tmp_path / "s.pts"
+    core.write_points(src, p, n)
+    assert cli.main(["reconstruct", str(src), "--method", "prior", "--out",
+                     str(tmp_path / "o.ply")]) == 1
+    assert "needs a shape space" in capsys.readouterr().err
+    assert cli.main(["reconstruct", str(src), "--method", "prior", "--space",
+                     str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "o.ply")]) == 1
+    assert "no shape-space file" in capsys.readouterr().err
+    # a per-shape decoder is not a space
+    assert cli.main(["reconstruct", str(src), "--method", "tangent", "--space", "x.pt",
+                     "--out", str(tmp_path / "o.ply")]) == 1
+    assert "apply to --method prior only" in capsys.readouterr().err
+
+
+def test_space_train_refuses_a_folder_that_is_not_a_collection(tmp_path, capsys):
+    assert cli.main(["space", "train", str(tmp_path), "--out",
+                     str(tmp_path / "s.safetensors")]) == 1
+    assert "collection.json" in capsys.readouterr().err
+    assert cli.main(["space", "train", str(tmp_path), "--out", str(tmp_path / "s.safetensors"),
+                     "--preset", "nope"]) == 1
+    assert "preset" in capsys.readouterr().err
