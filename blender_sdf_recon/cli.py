@@ -31,10 +31,6 @@ pointio = import_module(__package__ + ".core.pointio")
 methods = import_module(__package__ + ".core.methods")
 
 
-def _flag(name: str, meta) -> str:
-    return meta.get("cli") or "--" + name.replace("_", "-")
-
-
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     """One option per settings field; defaults are None so we know what was given."""
     normals = parser.add_argument_group("normals")
@@ -48,19 +44,8 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     groups += [(name, cls, f"{name} method") for name, cls in S.GROUPS.items()]
     for group, cls, title in groups:
         arg_group = parser.add_argument_group(f"{title} options")
-        for f, meta in S.iter_fields(cls):
-            dest = f"{group}.{f.name}" if group else f.name
-            default = f.default
-            help_text = f"{meta.get('help', '')} (default: {default!r})".replace("%", "%%")
-            kwargs = {"dest": dest, "default": None, "help": help_text}
-            if isinstance(default, bool):
-                kwargs["action"] = argparse.BooleanOptionalAction
-            elif meta.get("choices"):
-                kwargs["choices"] = [c[0] for c in meta["choices"]]
-            else:
-                kwargs["type"] = type(default)
-                kwargs["metavar"] = f.name.upper()
-            arg_group.add_argument(_flag(f.name, meta), **kwargs)
+        for f, _meta in S.iter_fields(cls):
+            S.add_argument(arg_group, f, f"{group}.{f.name}" if group else f.name)
 
 
 def settings_from_args(ns: argparse.Namespace) -> S.ReconstructionSettings:
@@ -104,7 +89,7 @@ def cmd_reconstruct(ns) -> int:
         if method.id == settings.method or not method.exclusive:
             continue
         cls = type(settings.group(method.id))
-        given = [_flag(f.name, meta) for f, meta in S.iter_fields(cls)
+        given = [S.option(f.name, meta) for f, meta in S.iter_fields(cls)
                  if f.name in method.exclusive and getattr(settings.group(method.id), f.name)]
         if given:
             raise core.SDFReconError(f"{' and '.join(given)} apply to --method {method.id} only "

@@ -24,6 +24,7 @@ from pathlib import Path
 
 _pkg = __package__
 core = import_module(_pkg + ".core")
+spec = import_module(_pkg + ".core.spec")
 
 
 def _echo(line: str) -> None:
@@ -33,10 +34,6 @@ def _echo(line: str) -> None:
 def _progress(ns):
     rank = int(os.environ.get("RANK", "0") or 0)
     return core.Progress(echo=None if ns.quiet or rank != 0 else _echo)
-
-
-def _flag(name: str, meta) -> str:
-    return meta.get("cli") or "--" + name.replace("_", "-")
 
 
 # -- collection --------------------------------------------------------------------------------
@@ -86,20 +83,11 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
     for model in spaces.REGISTRY.values():
         group = parser.add_argument_group(f"{model.id} options")
         for f, meta in S.iter_fields(model.settings):
-            flag = _flag(f.name, meta)
+            flag = spec.option(f.name, meta)
             if flag in seen:
                 continue
             seen.add(flag)
-            help_text = f"{meta.get('help', '')} (default: {f.default!r})".replace("%", "%%")
-            kwargs = {"dest": f"model.{f.name}", "default": None, "help": help_text}
-            if isinstance(f.default, bool):
-                kwargs["action"] = argparse.BooleanOptionalAction
-            elif meta.get("choices"):
-                kwargs["choices"] = [c[0] for c in meta["choices"]]
-            else:
-                kwargs["type"] = type(f.default)
-                kwargs["metavar"] = f.name.upper()
-            group.add_argument(flag, **kwargs)
+            spec.add_argument(group, f, f"model.{f.name}")
 
 
 def space_settings(ns):

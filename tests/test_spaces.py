@@ -132,3 +132,33 @@ def test_space_train_refuses_a_folder_that_is_not_a_collection(tmp_path, capsys)
     assert cli.main(["space", "train", str(tmp_path), "--out", str(tmp_path / "s.safetensors"),
                      "--preset", "nope"]) == 1
     assert "preset" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
+    """Two CPU processes (gloo): rank 0 writes the space and prints the summary; the loss
+    matches one process with the same global batch (the trajectory test is in
+    test_autodecoder.py)."""
+    import os
+    import subprocess
+    import sys
+
+    coll_dir, _ = trained
+    args = ["space", "train", str(coll_dir), "--epochs", "3", "--latent-dim", "16",
+            "--hidden-dim", "96", "--num-layers", "4", "--skip-layer", "2",
+            "--samples-per-shape", "512", "--shapes-per-batch", "2", "--json", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    one = subprocess.run([sys.executable, "-m", "blender_sdf_recon", *args, "--out",
+                          str(tmp_path / "one.safetensors")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                          "--nproc-per-node", "2", "-m", "blender_sdf_recon", *args, "--out",
+                          str(tmp_path / "two.safetensors")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert one.returncode == 0 and two.returncode == 0, two.stderr[-2000:]
+    lines = [json.loads(x) for x in two.stdout.splitlines() if x.startswith("{")]
+    assert len(lines) == 1 and lines[0]["world_size"] == 2
+    single = json.loads(one.stdout.strip().splitlines()[-1])
+    assert lines[0]["final_loss"] == pytest.approx(single["final_loss"], rel=1e-4)
+    assert sorted(p.name for p in tmp_path.glob("*.safetensors")) == ["one.safetensors",
+                                                                      "two.safetensors"]

@@ -723,11 +723,16 @@ def _train(data, names, ds: DeepSDFSettings, progress, log, ctx: _Dist) -> Space
         codes.weight.copy_(all_codes[owned].to(device))
     model = decoder
     if world > 1:
+        import inspect
+
         from torch.nn.parallel import DistributedDataParallel
 
+        # the decoder has no buffers to keep in step; torch 2.13 renamed the switch
+        params = inspect.signature(DistributedDataParallel.__init__).parameters
+        no_sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in params
+                   else {"broadcast_buffers": False})
         model = DistributedDataParallel(
-            decoder, device_ids=[device.index] if device.type == "cuda" else None,
-            broadcast_buffers=False)
+            decoder, device_ids=[device.index] if device.type == "cuda" else None, **no_sync)
     opt = torch.optim.Adam([{"params": decoder.parameters(), "lr": ds.lr_decoder},
                             {"params": codes.parameters(), "lr": ds.lr_codes}])
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -1111,19 +1116,11 @@ def read_samples(path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _settings_parser(parser: argparse.ArgumentParser) -> None:
+    from .spec import add_argument
+
     group = parser.add_argument_group("DeepSDF settings")
     for f in fields(DeepSDFSettings):
-        meta = f.metadata
-        kwargs = {"dest": f.name, "default": None,
-                  "help": f"{meta.get('help', '')} (default: {f.default!r})".replace("%", "%%")}
-        if isinstance(f.default, bool):
-            kwargs["action"] = argparse.BooleanOptionalAction
-        elif meta.get("choices"):
-            kwargs["choices"] = [c[0] for c in meta["choices"]]
-        else:
-            kwargs["type"] = type(f.default)
-            kwargs["metavar"] = f.name.upper()
-        group.add_argument(meta.get("cli") or "--" + f.name.replace("_", "-"), **kwargs)
+        add_argument(group, f, f.name)
 
 
 def settings_from_args(ns: argparse.Namespace) -> DeepSDFSettings:

@@ -29,7 +29,9 @@ from .spec import (  # noqa: F401
     DEVICES,
     PRECISIONS,
     SCHEDULES,
+    add_argument,
     check_value,
+    option,
     spec,
 )
 

@@ -90,3 +90,27 @@ def check_value(name: str, value, default, meta) -> None:
         raise SDFReconError(f"setting '{name}' is {value}; it must be at least {meta['min']}.")
     if meta.get("max") is not None and value > meta["max"]:
         raise SDFReconError(f"setting '{name}' is {value}; it must be at most {meta['max']}.")
+
+
+def option(name: str, meta) -> str:
+    """The command-line option of a field: its ``cli`` name, else ``--field-name``."""
+    return meta.get("cli") or "--" + name.replace("_", "-")
+
+
+def add_argument(group, f, dest: str) -> None:
+    """Add field ``f`` (a dataclass field made with :func:`spec`) to an argparse ``group`` as
+    its option, default None (so the caller can tell what was given): a switch for a bool,
+    the choices for an enum, else the default's type."""
+    import argparse
+
+    meta = f.metadata
+    help_text = f"{meta.get('help', '')} (default: {f.default!r})".replace("%", "%%")
+    kwargs = {"dest": dest, "default": None, "help": help_text}
+    if isinstance(f.default, bool):
+        kwargs["action"] = argparse.BooleanOptionalAction
+    elif meta.get("choices"):
+        kwargs["choices"] = [c[0] for c in meta["choices"]]
+    else:
+        kwargs["type"] = type(f.default)
+        kwargs["metavar"] = f.name.upper()
+    group.add_argument(option(f.name, meta), **kwargs)
