@@ -5,6 +5,8 @@ from types import SimpleNamespace
 
 import pytest
 
+from blender_sdf_recon.core import methods
+
 pytestmark = pytest.mark.blender
 
 
@@ -76,7 +78,7 @@ def draw(panel_cls, context, texts=None):
     return log
 
 
-@pytest.mark.parametrize("method", ["tangent", "neural", "poisson"])
+@pytest.mark.parametrize("method", list(methods.REGISTRY))
 def test_panels_draw_for_every_method(bpy_clean, method):
     bpy = bpy_clean
     from blender_sdf_recon.ui import panels
@@ -135,7 +137,7 @@ def too_long(texts):
     return [(kind, text) for kind, text in texts if len(text) > room[kind]]
 
 
-@pytest.mark.parametrize("method", ["tangent", "neural", "poisson"])
+@pytest.mark.parametrize("method", list(methods.REGISTRY))
 def test_every_text_fits_the_default_sidebar(bpy_clean, shared_data, method):
     """Issue 11: the sidebar cut "Distance Cut-off", "Estimate Normals" and the progress line.
     Every panel, with every field of every method open, a result with a decoder and metrics
@@ -151,7 +153,7 @@ def test_every_text_fits_the_default_sidebar(bpy_clean, shared_data, method):
     st.method = method
     texts = []
     for panel in (panels.SDF_RECON_PT_main, panels.SDF_RECON_PT_advanced,
-                  panels.SDF_RECON_PT_evaluate):
+                  panels.SDF_RECON_PT_evaluate, panels.SDF_RECON_PT_space):
         draw(panel, bpy.context, texts)
     st.reference_kind = "FILE"
     draw(panels.SDF_RECON_PT_evaluate, bpy.context, texts)

@@ -36,7 +36,7 @@ class PriorSettings:
                       "the Shape Space panel)", label="Space", subtype="FILE_PATH",
                       cli="--space")
     iterations: int = spec(400, "Optimisation steps of the latent code", min=1, max=100000,
-                           label="Fit Iterations")
+                           label="Iterations")
     frame: str = spec("fit", "How the cloud is placed in the space's frame", choices=FRAMES,
                       label="Frame")
     use_normals: bool = spec(True, "Fit the normals too where the cloud has them (off: "
