@@ -83,19 +83,22 @@ def _echo(line: str) -> None:
 def cmd_reconstruct(ns) -> int:
     settings = settings_from_args(ns)
     out = _check_out(ns.out)
-    # everything that can be refused is refused before minutes of work
-    for method in methods.REGISTRY.values():
-        # files a method reads or writes are never silently ignored under another method
-        if method.id == settings.method or not method.exclusive:
+    # everything that can be refused is refused before minutes of work; an option of
+    # another method would be silently ignored (--device is Neural's, --prior-device the
+    # Prior's), so it is refused by name
+    others: dict[str, list[str]] = {}
+    for dest, value in vars(ns).items():
+        group, _, name = dest.partition(".")
+        if value is None or not name or group == settings.method or group not in S.GROUPS:
             continue
-        cls = type(settings.group(method.id))
-        given = [S.option(f.name, meta) for f, meta in S.iter_fields(cls)
-                 if f.name in method.exclusive and getattr(settings.group(method.id), f.name)]
-        if given:
-            raise core.SDFReconError(f"{' and '.join(given)} apply to --method {method.id} only "
-                                     f"(this run uses --method {settings.method}).")
-    if settings.neural.save_model:
-        pointio.check_output(settings.neural.save_model, (".pt", ".safetensors"))
+        meta = S.GROUPS[group].__dataclass_fields__[name].metadata
+        others.setdefault(group, []).append(S.option(name, meta))
+    for group, given in others.items():
+        raise core.SDFReconError(f"{' and '.join(given)} apply to --method {group} only "
+                                 f"(this run uses --method {settings.method}).")
+    own = settings.group(settings.method) if settings.method in S.GROUPS else None
+    if getattr(own, "save_model", ""):
+        pointio.check_output(own.save_model, (".pt", ".safetensors"))
     if ns.blend:
         pointio.check_output(ns.blend, (".blend",))
     t0 = time.perf_counter()

@@ -148,15 +148,12 @@ def _code_for(model, space, what: str, ns, progress):
         names = ", ".join(list(space.names)[:5])
         raise core.SDFReconError(f"'{what}' is neither a training shape of this space (e.g. "
                                  f"{names}) nor a point-cloud file.")
-    cloud = core.read_points(path, require_normals=False)
-    points = cloud.points
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = 0.5 * (lo + hi)
     import numpy as np
 
-    scale = float(np.linalg.norm(points - centre, axis=1).max()) or 1.0
-    if ns.frame == "space":
-        centre, scale = np.zeros(3), 1.0
+    prior = import_module(_pkg + ".core.methods.prior")
+    cloud = core.read_points(path, require_normals=False)
+    points = cloud.points
+    centre, scale = (np.zeros(3), 1.0) if ns.frame == "space" else prior.fit_frame(points)
     code, info = model.fit(space, (points - centre) / scale, cloud.normals,
                            iterations=ns.iterations, progress=progress)
     return code, {"source": str(path), "residual": info.get("residual")}
@@ -165,6 +162,10 @@ def _code_for(model, space, what: str, ns, progress):
 def cmd_space_interpolate(ns) -> int:
     spaces = import_module(_pkg + ".core.spaces")
     autodecoder = import_module(_pkg + ".core.autodecoder")
+    if not 8 <= ns.resolution <= 2048:
+        raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
+    grid = import_module(_pkg + ".core.grid")
+    grid.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
     if ns.steps < 2 or ns.steps > 1000:
         raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
                                  "included).")

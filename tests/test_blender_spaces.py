@@ -73,3 +73,14 @@ def test_collection_train_interpolate_and_prior_in_blender(bpy_clean, tmp_path):
     verts = np.array([v.co[:] for v in result.data.vertices])
     assert np.abs(verts).max() <= 1.1 + 1e-4  # inside the grid over the space's unit sphere
     assert shapespace.JOB_KEY == "Shape Space"
+
+    # a saved file with the space as a relative path, and points without normals
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))
+    st = bpy.context.scene.sdf_recon
+    st.prior.space = "//space.safetensors"
+    bare = objects.create_points_object("bare", p, None)
+    bpy.context.view_layer.objects.active = bare
+    st.points_object = bare
+    assert st.normals == "given"
+    assert bpy.ops.sdf_recon.reconstruct() == {"FINISHED"}
+    assert bpy.context.active_object.name.startswith("bare_prior")

@@ -53,6 +53,32 @@ def toy():
     assert "toy" not in S.GROUPS
 
 
+def test_registering_refuses_clashing_ids_and_options():
+    with pytest.raises(ValueError, match="reserved"):
+        methods.register(_toy(id="seed"))
+    with pytest.raises(ValueError, match="reserved"):
+        methods.register(_toy(id="space_file"))
+
+    @dataclass
+    class Clashing:
+        epochs: int = spec(3, "Clashes with the neural method's --epochs", min=1)
+
+    with pytest.raises(ValueError, match="--epochs"):
+        methods.register(_toy(settings=Clashing))
+    assert "toy" not in methods.REGISTRY
+    for method in list(methods.REGISTRY.values()):  # the built-ins pass the same check
+        methods._check_options(method)
+
+
+def test_options_of_another_method_are_refused(tmp_path, capsys, sphere_cloud):
+    points, normals = sphere_cloud
+    src = tmp_path / "s.pts"
+    core.write_points(src, points, normals)
+    assert cli.main(["reconstruct", str(src), "--method", "tangent", "--epochs", "5",
+                     "--out", str(tmp_path / "o.ply")]) == 1
+    assert "--epochs apply to --method neural only" in capsys.readouterr().err
+
+
 def test_builtin_methods_come_from_the_registry():
     assert list(methods.REGISTRY) == ["tangent", "neural", "poisson", "prior"]
     assert [m[0] for m in S.METHODS] == list(methods.REGISTRY)

@@ -65,6 +65,29 @@ def test_prior_reconstructs_a_training_shape_better_than_another_shape(trained, 
 
 
 @pytest.mark.slow
+def test_the_fit_frame_places_a_cloud_in_any_coordinates(trained):
+    """A training shape's cloud scaled by 3 and moved far away, in the fit frame, gives the
+    reconstruction of the cloud in the space's own frame, scaled and moved alike: the fit
+    frame puts the farthest point at the collection's radius (0.97), where the shapes were."""
+    coll_dir, space = trained
+    coll = collection.load(coll_dir)
+    p, n = sample_surface(coll.mesh(coll.train[0]), 600, seed=4)
+    shift = np.array([120.0, -40.0, 7.0])
+    made = {}
+    for frame, cloud in (("space", p), ("fit", 3.0 * p + shift)):
+        settings = core.ReconstructionSettings(method="prior", resolution=48)
+        settings.prior.space, settings.prior.iterations = str(space), 150
+        settings.prior.frame = frame
+        made[frame] = core.reconstruct(cloud, n, settings)
+    assert made["fit"].stats["prior"]["scale"] == pytest.approx(3.0, rel=0.02)
+    lo, hi = made["space"].mesh.bounds()
+    flo, fhi = made["fit"].mesh.bounds()
+    size = 3.0 * np.linalg.norm(hi - lo)
+    assert np.abs(flo - (3.0 * lo + shift)).max() < 0.03 * size
+    assert np.abs(fhi - (3.0 * hi + shift)).max() < 0.03 * size
+
+
+@pytest.mark.slow
 def test_interpolation_endpoints_are_the_training_shapes(trained, tmp_path, capsys):
     coll_dir, space = trained
     coll = collection.load(coll_dir)

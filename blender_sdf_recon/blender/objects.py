@@ -80,7 +80,7 @@ def placement(obj) -> dict:
 
 #: the datablock kinds an import or a reconstruction may create, in the order they are removed
 #: again when it fails (users before what they use)
-_MADE_KINDS = ("objects", "meshes", "node_groups", "materials")
+_MADE_KINDS = ("objects", "meshes", "node_groups", "materials", "collections", "actions")
 
 
 @contextlib.contextmanager

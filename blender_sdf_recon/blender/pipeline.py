@@ -21,6 +21,7 @@ import bpy
 import numpy as np
 
 from .. import core
+from ..core import methods
 from ..core.errors import SDFReconError
 from ..core.settings import ReconstructionSettings
 from . import objects
@@ -96,7 +97,8 @@ def job_inputs(obj, settings: ReconstructionSettings) -> JobInputs:
     pts, normals = objects.read_points(obj, world=False)
     if len(pts) == 0:
         raise SDFReconError(f"'{obj.name}' has no vertices.")
-    if normals is None and settings.normals == "given":
+    needs = methods.get(settings.method).needs_normals
+    if normals is None and settings.normals == "given" and needs:
         raise SDFReconError(f"'{obj.name}' has no normals (no 'normal' attribute and no faces). "
                             "Set Normals to 'Estimate' in the panel, or run Estimate Normals.")
     collection = obj.users_collection[0].name if obj.users_collection else None

@@ -76,9 +76,15 @@ def collection_from_objects(objs, out: str, test_fraction: float = 0.2,
     def work(progress):
         progress.set_phases({"exporting": 0.05, "importing": 0.95})
         with tempfile.TemporaryDirectory(prefix="sdf_recon_shapes_") as tmp:
+            used: set[str] = set()
             for i, (name, verts, tris) in enumerate(meshes):
                 progress.update("exporting", i / len(meshes))
-                safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+                safe = base = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+                k = 1
+                while safe.lower() in used:  # "Sofa A" and "Sofa_A"; case-blind file systems
+                    k += 1
+                    safe = f"{base}_{k}"
+                used.add(safe.lower())
                 core.write_mesh(Path(tmp) / f"{safe}.ply", core.Mesh(verts, tris))
             progress.update("importing", 0.0)
             coll = collection.import_folder(tmp, folder, test_fraction=test_fraction,

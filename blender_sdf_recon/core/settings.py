@@ -98,7 +98,8 @@ class ReconstructionSettings(_Common):
     """Everything that decides the output of one reconstruction: the common fields (a
     dataclass's) and one settings object per registered method, ``settings.<id>``, passed by
     keyword or defaulted (``ReconstructionSettings(method="neural",
-    neural=neural_preset("reference"))``)."""
+    neural=neural_preset("reference"))``). Copy with ``copy.deepcopy`` and serialise with
+    :meth:`to_dict`: ``dataclasses.replace``/``asdict`` see only the common fields."""
 
     def __init__(self, *args, **kwargs):
         groups = {}
@@ -107,6 +108,13 @@ class ReconstructionSettings(_Common):
             groups[name] = cls() if value is None else value
         super().__init__(*args, **kwargs)
         self.__dict__.update(groups)
+
+    def __getattr__(self, name):
+        # only reached when the attribute is missing: a method registered after this object
+        # was made gets its defaults
+        if not name.startswith("_") and name in _methods.groups():
+            return self.group(name)
+        raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 
     def group(self, name: str):
         """The settings of method ``name`` (made with its defaults if this object predates the

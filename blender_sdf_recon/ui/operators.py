@@ -449,6 +449,11 @@ class SDF_RECON_OT_use_result_settings(bpy.types.Operator):
 
         record = pipeline.result_record(context.active_object)
         st = context.scene.sdf_recon
+        method = record["settings"].get("method")
+        if method not in methods.REGISTRY:
+            self.report({"ERROR"}, f"This result was made by the method '{method}', which is "
+                                   "not installed here")
+            return {"CANCELLED"}
         properties.props_from_settings(st, ReconstructionSettings.from_dict(record["settings"]))
         source = bpy.data.objects.get(record.get("source_object", ""))
         if source is not None:
@@ -617,6 +622,7 @@ class SDF_RECON_OT_space_train(_SpaceJob, bpy.types.Operator):
             name = os.path.basename(os.path.normpath(bpy.path.abspath(st.space_collection)))
             out = pipeline.default_model_path(f"{name}_space",
                                               prefs.model_dir if prefs is not None else "")
+            os.makedirs(os.path.dirname(out), exist_ok=True)
         return shapespace.training(st.space_collection, out, st.space_model, st.space_preset,
                                    st.space_epochs)
 

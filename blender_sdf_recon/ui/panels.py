@@ -57,12 +57,17 @@ def grid_estimate(obj, st) -> str:
     if obj is None or obj.type != "MESH" or not len(obj.data.vertices):
         return ""
     corners = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)
+    settings = properties.settings_from_props(st)
+    method = methods.REGISTRY.get(st.method)
     try:
-        g = gridmod.make_grid(corners, st.resolution, st.padding)
+        if method is not None and method.grid is not None:
+            g = method.grid(corners, settings, np.zeros(3))
+        else:
+            g = gridmod.make_grid(corners, st.resolution, st.padding)
     except SDFReconError:
         return ""
     cells = "×".join(str(c) for c in g.cells)
-    stages = gridmod.estimate_job(len(obj.data.vertices), g, properties.settings_from_props(st))
+    stages = gridmod.estimate_job(len(obj.data.vertices), g, settings)
     return f"Grid {cells}, about {gridmod.format_bytes(gridmod.job_total(stages))}"
 
 
@@ -129,7 +134,8 @@ class SDF_RECON_PT_main(bpy.types.Panel):
                      icon="NORMALS_VERTEX")
         row.operator(operators.SDF_RECON_OT_repair_normals.bl_idname, text="Repair",
                      icon="MOD_NORMALEDIT")
-        if obj is not None and "normal" not in obj.data.attributes and not obj.data.polygons:
+        if (obj is not None and "normal" not in obj.data.attributes and not obj.data.polygons
+                and (method is None or method.needs_normals)):
             layout.label(text="No normals: estimate them, or set Normals to Estimate",
                          icon="ERROR")
         _draw_method(layout, st, advanced=False)

@@ -3,6 +3,8 @@ CLI and the Python API. ``Scene.sdf_recon`` holds the settings of the next recon
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import bpy
 from bpy.props import (
     BoolProperty,
@@ -19,6 +21,11 @@ from ..core import settings as S
 
 _INT32 = 2**31 - 1
 _applying_preset = False
+
+
+#: options of a path property: "//" (relative to the .blend) is supported from Blender 4.5 on,
+#: which warns for a relative path in a property that does not say so (4.2 knows no such flag)
+_PATH = {"options": {"PATH_SUPPORTS_BLEND_RELATIVE"}} if bpy.app.version >= (4, 5, 0) else {}
 
 
 def _label(f, meta) -> str:
@@ -58,7 +65,9 @@ def make_property(f, meta, update=None):
             extra["max"] = float(meta["max"])
         return FloatProperty(default=default, precision=_float_precision(default), **extra, **kw)
     if isinstance(default, str):
-        return StringProperty(default=default, subtype=meta.get("subtype") or "NONE", **kw)
+        subtype = meta.get("subtype") or "NONE"
+        extra = _PATH if subtype in ("FILE_PATH", "DIR_PATH") else {}
+        return StringProperty(default=default, subtype=subtype, **extra, **kw)
     raise TypeError(f"no property type for field {f.name}")
 
 
@@ -154,7 +163,7 @@ _top.update({
     "sphere_center": FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
                                          subtype="TRANSLATION"),
     "sphere_radius": FloatProperty(name="Radius", default=1.0, min=1e-9),
-    "reference_file": StringProperty(name="File", subtype="FILE_PATH", default="",
+    "reference_file": StringProperty(name="File", subtype="FILE_PATH", **_PATH, default="",
                                      description="A .ply or .obj mesh to score against"),
     "tau_percent": FloatProperty(
         name="F-score τ %", default=1.0, min=0.001, max=100.0,
@@ -165,7 +174,7 @@ _top.update({
     "emd_samples": IntProperty(name="EMD Samples", default=2000, min=0, max=10_000,
                                description="Points per mesh for the Earth Mover's distance "
                                            "(exact assignment); 0 skips it"),
-    "figure_path": StringProperty(name="Figure", subtype="FILE_PATH", default="",
+    "figure_path": StringProperty(name="Figure", subtype="FILE_PATH", **_PATH, default="",
                                   description="Where Render Comparison writes its PNG"),
     "figure_engine": EnumProperty(name="Engine", default="WORKBENCH",
                                   items=[("WORKBENCH", "Workbench", "Fast, no GPU needed"),
@@ -173,11 +182,11 @@ _top.update({
     "figure_cell_size": IntProperty(name="Cell Size", default=400, min=64, max=2048,
                                     subtype="PIXEL"),
     "space_collection": StringProperty(
-        name="Collection", subtype="DIR_PATH", default="",
+        name="Collection", subtype="DIR_PATH", **_PATH, default="",
         description="A shape collection folder (collection.json and its meshes): made from "
                     "the selected objects, or by 'collection generate' / 'collection import'"),
     "space_file": StringProperty(
-        name="Space", subtype="FILE_PATH", default="",
+        name="Space", subtype="FILE_PATH", **_PATH, default="",
         description="The shape-space file: written by Train, read by Interpolate (and by the "
                     "Prior method)"),
     "space_model": EnumProperty(
@@ -242,13 +251,21 @@ def settings_from_props(pg, device: str | None = None) -> S.ReconstructionSettin
         sub = getattr(pg, group, None)
         if sub is None:  # a method registered after the panel's properties were made
             continue
-        values = {f.name: _value(sub, f.name) for f, meta in S.iter_fields(cls)
-                  if meta.get("ui", True)}
+        values = {}
+        for f, meta in S.iter_fields(cls):
+            if not meta.get("ui", True):
+                continue
+            value = _value(sub, f.name)
+            if meta.get("subtype") in ("FILE_PATH", "DIR_PATH") and value:
+                value = bpy.path.abspath(value)  # "//model.safetensors" next to the .blend
+            values[f.name] = value
         groups[group] = cls(**values)
     if device:
-        groups["neural"].device = device
-        # the spectral solve only has a CPU (numpy) and a CUDA (torch) path
-        groups["poisson"].device = device if device in ("cuda", "auto") else "cpu"
+        # the preference reaches every method with a device, as far as it can run there
+        for sub in groups.values():
+            meta = {f.name: f.metadata for f in fields(type(sub))}.get("device")
+            if meta is not None and meta.get("choices"):
+                sub.device = device if device in [c[0] for c in meta["choices"]] else "cpu"
     return S.ReconstructionSettings(**top, **groups)
 
 

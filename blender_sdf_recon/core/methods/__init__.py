@@ -106,15 +106,61 @@ REGISTRY: dict[str, Method] = {}
 CHOICES: list[tuple[str, str, str]] = []
 
 
-def register(method: Method) -> Method:
-    """Add ``method`` (or replace the one with its id)."""
+#: names a method id cannot take: the common settings' fields and methods, and the panel's
+#: own properties beside the method groups (``ui/properties.py``)
+RESERVED = {"method", "resolution", "padding", "adaptive", "normals", "remove_outliers",
+            "normal_neighbors", "seed", "max_memory_gb", "group", "to_dict", "to_json",
+            "from_dict", "points_object", "reference_object", "show_advanced",
+            "reference_kind", "sphere_center", "sphere_radius", "reference_file",
+            "tau_percent", "metric_samples", "emd_samples", "figure_path", "figure_engine",
+            "figure_cell_size", "remesh_resolution", "space_collection", "space_file",
+            "space_model", "space_preset", "space_epochs", "interp_from", "interp_to",
+            "interp_steps", "interp_resolution"}
+
+
+def _options(method: Method) -> dict[str, str]:
+    """{command-line option: field} of a method's settings."""
+    from dataclasses import fields as dc_fields
+
+    from ..spec import option
+
+    if method.settings is None:
+        return {}
+    return {option(f.name, f.metadata): f.name for f in dc_fields(method.settings)}
+
+
+def register(method: Method, check_options: bool = True) -> Method:
+    """Add ``method`` (or replace the one with its id). Refused (ValueError): an id that is
+    not an identifier or clashes with a common setting or the panel's own properties, and
+    settings whose command-line options another method already has (give the field a
+    ``cli=`` name). The built-in methods skip the option check while the package loads (the
+    settings module is not complete yet); tests/test_registry.py checks them."""
     if not method.id.isidentifier():
         raise ValueError(f"method id {method.id!r} must be a Python identifier")
-    if method.id in ("method",) or method.id.startswith("_"):
+    if method.id in RESERVED or method.id.startswith("_"):
         raise ValueError(f"method id {method.id!r} is reserved")
+    if check_options:
+        _check_options(method)
     REGISTRY[method.id] = method
     CHOICES[:] = [(m.id, m.label, m.description) for m in REGISTRY.values()]
     return method
+
+
+def _check_options(method: Method) -> None:
+    from dataclasses import fields as dc_fields
+
+    from ..settings import _Common
+
+    taken = {"--" + f.name.replace("_", "-") for f in dc_fields(_Common)}
+    taken |= {"--out", "-o", "--blend", "--json", "--quiet", "-q", "--estimate-normals",
+              "--repair-normals", "--help", "-h"}
+    for other in REGISTRY.values():
+        if other.id != method.id:
+            taken |= set(_options(other))
+    clash = sorted(set(_options(method)) & taken)
+    if clash:
+        raise ValueError(f"method {method.id!r}: the options {', '.join(clash)} are taken; "
+                         "give those fields a cli= name of their own")
 
 
 def unregister(method_id: str) -> None:
@@ -136,4 +182,4 @@ def groups() -> dict[str, type]:
 
 
 for _name in BUILTIN:
-    register(importlib.import_module(f"{__name__}.{_name}").METHOD)
+    register(importlib.import_module(f"{__name__}.{_name}").METHOD, check_options=False)

@@ -16,9 +16,9 @@ from ..spec import spec
 from . import Method, Prepared
 
 FRAMES = [
-    ("fit", "Fit to sphere", "Scale the cloud's bounding box into the space's unit sphere, as "
-                             "the collection's shapes were (for complete clouds in any "
-                             "coordinates)"),
+    ("fit", "Fit to sphere", "Centre the cloud's bounding box and scale its farthest point to "
+                             "the radius the collection's shapes have (for complete clouds in "
+                             "any coordinates)"),
     ("space", "Space's frame", "The cloud already lies in the space's frame, like the "
                                "collection's shapes (for partial scans, whose bounding box "
                                "is not the shape's)"),
@@ -48,15 +48,24 @@ class PriorSettings:
                        ui=False, cli="--prior-device", label="Device")
 
 
+def fit_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre, scale) putting a complete cloud where a collection puts its shapes: the
+    bounding box's centre at the origin, the farthest point at the collection's radius
+    (``families.UNIT_RADIUS``, 0.97)."""
+    from ..families import UNIT_RADIUS
+
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    radius = float(np.linalg.norm(points - centre, axis=1).max())
+    return centre, (radius / UNIT_RADIUS) if radius > 0 else 1.0
+
+
 def frame(points: np.ndarray, settings, origin=None) -> tuple[np.ndarray, float]:
     """(centre, scale) with unit-sphere coordinates u = (local - centre) / scale."""
     if settings.prior.frame == "space":
         origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
         return -origin, 1.0
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    scale = float(np.linalg.norm(points - centre, axis=1).max())
-    return centre, scale if scale > 0 else 1.0
+    return fit_frame(points)
 
 
 def check(settings) -> None:
@@ -64,6 +73,11 @@ def check(settings) -> None:
     if not settings.prior.space:
         raise SDFReconError("the Prior method needs a shape space: give --space FILE (made by "
                             "'space train'), or choose one in the panel.")
+    from pathlib import Path
+
+    if not Path(settings.prior.space).is_file():
+        raise SDFReconError(f"no shape-space file at {settings.prior.space}. Train one with "
+                            "'python -m blender_sdf_recon space train DIR --out FILE'.")
 
 
 def make_grid(points, settings, origin):

@@ -5,7 +5,7 @@ A model is one module here defining ``MODEL = SpaceModel(...)``: its id (also th
 its files carry), label and description, its settings dataclass and presets (``space train``'s
 options come from them), the modules it needs, and four functions: ``train(collection,
 settings, progress)`` (returns the trained space, which has ``save(path)``), ``load(path,
-device)``, ``fit(space, points, normals, iterations, progress)`` -> ``(code, info)`` (points
+device)``, ``fit(space, points, normals, iterations, progress, seed)`` -> ``(code, info)`` (points
 and normals in the space's unit-sphere frame; ``info["residual"]`` the mean |SDF| at the
 points) and ``field(space, code, progress)`` (an extraction field in the unit-sphere frame).
 Adding a model is one module, one line in :data:`BUILTIN`, its tests.
