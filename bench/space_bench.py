@@ -61,11 +61,14 @@ def run_method(method: str, points, normals, space_path: Path, resolution: int):
 
 
 def score(mesh, gt, samples: int) -> dict:
-    m = metrics.evaluate(mesh, gt, samples=samples, tau=0.01, emd_samples=1000, seed=0)
+    """Metrics in the unit-sphere frame; F-score at the project's usual tau (1% of the
+    reference's bounding-box diagonal) and at the stricter tau = 0.01."""
+    m = metrics.evaluate(mesh, gt, samples=samples, tau_rel=0.01, emd_samples=1000, seed=0)
+    strict = metrics.evaluate(mesh, gt, samples=samples, tau=0.01, emd_samples=0, seed=0)
     return {"chamfer_l2_e3": 1e3 * m["chamfer_l2"], "chamfer_l1": m["chamfer_l1"],
-            "emd": m["emd"], "fscore": m["fscore"], "normal_consistency":
-            m["normal_consistency"], "components": mesh.component_count(),
-            "closed": mesh.is_closed()}
+            "emd": m["emd"], "fscore": m["fscore"], "tau": m["tau"],
+            "fscore_001": strict["fscore"], "normal_consistency": m["normal_consistency"],
+            "components": mesh.component_count(), "closed": mesh.is_closed()}
 
 
 def main() -> None:
@@ -124,9 +127,13 @@ def main() -> None:
                     continue
                 try:
                     result, seconds = run_method(method, p, n, space_path, ns.resolution)
+                    meshes = out / "meshes"
+                    meshes.mkdir(exist_ok=True)
+                    core.write_mesh(meshes / f"{name}_{kind}_{method}.ply", result.mesh)
                     row = score(result.mesh, gt, ns.samples) | {"seconds": seconds}
                     if method == "prior":
                         row["residual"] = result.stats["prior"]["residual"]
+                        row["dropped_pieces"] = result.stats["prior"]["dropped_pieces"]
                         row["code"] = result.stats["prior"]["code"]
                 except core.SDFReconError as exc:
                     row = {"error": str(exc)}
@@ -142,9 +149,14 @@ def main() -> None:
         b = np.array(runs[f"{test[1]}/clean/prior"]["code"], dtype=np.float32)
         steps = []
         for code in autodecoder.interpolate(a, b, 8):
-            mesh = spaces.mesh_of(model, space, code, ns.resolution)
+            raw = spaces.mesh_of(model, space, code, ns.resolution, min_piece=0.0)
+            mesh, dropped = raw.drop_small_pieces(spaces.MIN_PIECE)
+            labels = raw.component_labels()
+            areas = sorted(np.bincount(labels, weights=raw.face_areas()) / raw.area())
             steps.append({"components": mesh.component_count(), "closed": mesh.is_closed(),
-                          "faces": mesh.num_faces})
+                          "faces": mesh.num_faces, "raw_components": raw.component_count(),
+                          "dropped": dropped, "largest_dropped_share":
+                          float(areas[-2]) if len(areas) > 1 else 0.0})
         results["interpolation"] = {"from": test[0], "to": test[1], "steps": steps}
         results_path.write_text(json.dumps(results, indent=1))
 
@@ -177,7 +189,7 @@ def report(results: dict, test: list[str], ns) -> None:
             got = [runs.get(f"{n}/{kind}/{method}", {}) for n in test]
             ok = [g for g in got if "error" not in g and g]
             if not ok:
-                rows.append([kind, method, "failed", "", "", "", "", "", f"{len(got)}"])
+                rows.append([kind, method, "failed", "", "", "", "", "", "", f"{len(got)}"])
                 continue
             l2 = np.array([g["chamfer_l2_e3"] for g in ok])
             emd = np.array([g["emd"] for g in ok])
@@ -185,6 +197,7 @@ def report(results: dict, test: list[str], ns) -> None:
                          float(emd.mean()), float(np.median(emd)),
                          float(np.mean([g["chamfer_l1"] for g in ok])),
                          float(np.mean([g["fscore"] for g in ok])),
+                         float(np.mean([g["fscore_001"] for g in ok])),
                          f"{len(ok)}/{len(got)}"])
     wins = []
     for kind in ("clean", "partial", "sparse"):
@@ -205,17 +218,27 @@ def report(results: dict, test: list[str], ns) -> None:
              f"{tr['samples_seconds'] / 60:.1f} min). Partial clouds lost "
              f"{100 * results.get('partial_removed', 0):.0f}% of their points.", "",
              table(["input", "method", "Chamfer-L2 x1e-3 mean", "median", "EMD mean",
-                    "median", "Chamfer-L1 mean", "F-score (tau 0.01)", "runs"], rows), "",
+                    "median", "Chamfer-L1 mean", "F-score (1% diag.)", "F-score (tau 0.01)",
+                    "runs"], rows), "",
              "Shapes where the prior beats both per-shape methods on Chamfer-L1 and F-score "
              "(target: at least 75% on partial and sparse):", "",
              table(["input", "prior wins", "share"], wins)]
     interp = results.get("interpolation")
     if interp:
         single = sum(s["components"] == 1 and s["closed"] for s in interp["steps"])
+        raw = interp["steps"]
+        share = max(s["largest_dropped_share"] for s in raw)
         lines += ["", f"Interpolation {interp['from']} -> {interp['to']} (8 steps between the "
-                  f"prior's clean reconstructions): {single} of {len(interp['steps'])} meshes "
-                  "are a single closed component (components per step: "
-                  f"{', '.join(str(s['components']) for s in interp['steps'])})."]
+                  f"prior's clean reconstructions): {single} of {len(raw)} meshes are a single "
+                  "closed component after specks below "
+                  f"{100 * spaces.MIN_PIECE:.1f}% of the area are dropped (as the prior and "
+                  "interpolation do by default). As extracted, pieces per step: "
+                  f"{', '.join(str(s['raw_components']) for s in raw)}; the largest dropped "
+                  f"speck is {100 * share:.3f}% of its mesh's area."]
+        dropped = [r.get("dropped_pieces", 0) for k, r in runs.items()
+                   if k.endswith("/prior") and "error" not in r]
+        lines += ["", f"Prior reconstructions with specks dropped: {sum(d > 0 for d in dropped)}"
+                  f" of {len(dropped)} ({sum(dropped)} pieces in all)."]
     ref = results.get("reference")
     if ref:
         took = ref["seconds_2_epochs_8_shapes"]

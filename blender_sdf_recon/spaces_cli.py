@@ -180,7 +180,8 @@ def cmd_space_interpolate(ns) -> int:
     for i, code in enumerate(codes):
         progress.update("meshing", i / len(codes), detail=f"step {i + 1}/{len(codes)}")
         mesh = spaces.mesh_of(model, space, code, ns.resolution,
-                              progress=import_module(_pkg + ".core.progress").CheckOnly(progress))
+                              progress=import_module(_pkg + ".core.progress").CheckOnly(progress),
+                              min_piece=ns.min_piece)
         path = out / f"step_{i:03d}.ply"
         core.write_mesh(path, mesh)
         rows.append({"step": i, "t": i / (len(codes) - 1), "file": str(path),
@@ -290,6 +291,9 @@ def add_parsers(sub) -> None:
     it.add_argument("--out", "-o", required=True, help="folder for step_000.ply ...")
     it.add_argument("--resolution", type=int, default=128, help="extraction grid (default: "
                     "128)")
+    it.add_argument("--min-piece", type=float, default=0.005, help="drop closed pieces smaller "
+                    "than this fraction of the surface area, specks where the field grazes zero "
+                    "(default: 0.005; 0 keeps every piece)")
     it.add_argument("--iterations", type=int, default=400, help="code fitting steps for a "
                     "cloud (default: 400)")
     it.add_argument("--frame", default="fit", choices=["fit", "space"], help="how a cloud is "

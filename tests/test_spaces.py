@@ -185,3 +185,20 @@ def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
     assert lines[0]["final_loss"] == pytest.approx(single["final_loss"], rel=1e-4)
     assert sorted(p.name for p in tmp_path.glob("*.safetensors")) == ["one.safetensors",
                                                                       "two.safetensors"]
+
+
+def test_specks_are_dropped_and_the_largest_piece_kept():
+    from blender_sdf_recon.core.mesh import Mesh, icosphere
+
+    body, speck = icosphere(3), icosphere(0)
+    speck = Mesh(0.05 * speck.vertices + 2.0, speck.faces)
+    both = Mesh(np.vstack([body.vertices, speck.vertices]),
+                np.vstack([body.faces, speck.faces + body.num_vertices]))
+    assert both.component_count() == 2
+    cleaned, dropped = both.drop_small_pieces(0.005)
+    assert dropped == 1 and cleaned.component_count() == 1 and cleaned.is_closed()
+    assert cleaned.num_faces == body.num_faces
+    assert both.drop_small_pieces(0.0) == (both, 0)
+    # two pieces of a similar size are both kept, and a lone speck is never removed
+    assert both.drop_small_pieces(0.5)[0].num_faces == body.num_faces
+    assert speck.drop_small_pieces(0.9) == (speck, 0)

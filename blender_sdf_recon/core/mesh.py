@@ -76,16 +76,35 @@ class Mesh:
         are not counted)."""
         if self.num_faces == 0:
             return 0
+        return int(self.component_labels().max()) + 1
+
+    def component_labels(self) -> np.ndarray:
+        """The connected piece of each face, numbered from 0."""
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 
         f = self.faces
-        rows = np.concatenate([f[:, 0], f[:, 1]])
-        cols = np.concatenate([f[:, 1], f[:, 2]])
         n = self.num_vertices
-        graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+        graph = coo_matrix((np.ones(2 * len(f), dtype=np.int8),
+                            (np.concatenate([f[:, 0], f[:, 1]]),
+                             np.concatenate([f[:, 1], f[:, 2]]))), shape=(n, n))
         _, labels = connected_components(graph, directed=False)
-        return int(len(np.unique(labels[np.unique(f)])))
+        _, per_face = np.unique(labels[f[:, 0]], return_inverse=True)
+        return per_face
+
+    def drop_small_pieces(self, min_fraction: float) -> tuple[Mesh, int]:
+        """Remove the connected pieces whose area is below ``min_fraction`` of the whole
+        surface's (specks where a learned field grazes zero); returns the mesh and the number
+        of pieces removed. The largest piece is always kept."""
+        if self.num_faces == 0 or min_fraction <= 0:
+            return self, 0
+        labels = self.component_labels()
+        area = np.bincount(labels, weights=self.face_areas())
+        keep = area >= min_fraction * area.sum()
+        keep[int(np.argmax(area))] = True
+        if keep.all():
+            return self, 0
+        return self.remove_faces(keep[labels]), int((~keep).sum())
 
     def is_closed(self) -> bool:
         return self.num_faces > 0 and self.boundary_edge_count() == 0

@@ -39,6 +39,10 @@ class PriorSettings:
                            label="Iterations")
     frame: str = spec("fit", "How the cloud is placed in the space's frame", choices=FRAMES,
                       label="Frame")
+    min_piece: float = spec(0.005, "Drop closed pieces of the mesh smaller than this fraction "
+                            "of its surface area: specks (a few voxels) where the learned field "
+                            "grazes zero, which no shape of a collection has; 0 keeps every "
+                            "piece", min=0.0, max=0.5, label="Drop Specks", advanced=True)
     use_normals: bool = spec(True, "Fit the normals too where the cloud has them (off: "
                              "positions only)", label="Use Normals", advanced=True)
     device: str = spec("cpu", "Where the code is fitted and the decoder evaluated",
@@ -124,7 +128,13 @@ def prepare(job) -> Prepared:
             f"the cloud is far from the shape space: the fitted surface misses the points by "
             f"{residual:.3f} of the shapes' radius on average (shapes like the training ones "
             f"stay under {RESIDUAL_WARNING}); the mesh shows the nearest shape the space knows")
-    return Prepared(field=field, stats=stats, timings={"load_space": t_load, "fit": t_fit})
+    def post(mesh):
+        mesh, dropped = mesh.drop_small_pieces(ps.min_piece)
+        stats["prior"]["dropped_pieces"] = dropped
+        return mesh, 0
+
+    return Prepared(field=field, stats=stats, timings={"load_space": t_load, "fit": t_fit},
+                    post=post)
 
 
 def memory(n_points: int, grid_bytes: int, settings) -> dict:

@@ -115,13 +115,20 @@ def unit_grid(resolution: int, padding: float = 0.05):
     return make_grid(np.array([[-r, -r, -r], [r, r, r]]), resolution, 0.0)
 
 
-def mesh_of(model: SpaceModel, space, code, resolution: int = 128, progress=None):
-    """The surface of latent ``code`` in the space's unit-sphere frame (adaptive extraction)."""
+#: the share of the surface area below which a closed piece is a speck (see the Prior
+#: method's ``min_piece``)
+MIN_PIECE = 0.005
+
+
+def mesh_of(model: SpaceModel, space, code, resolution: int = 128, progress=None,
+            min_piece: float = MIN_PIECE):
+    """The surface of latent ``code`` in the space's unit-sphere frame (adaptive extraction),
+    without pieces smaller than ``min_piece`` of its area (0: every piece)."""
     from ..extract import extract_surface
 
     mesh, _ = extract_surface(model.field(space, code, progress=progress),
                               unit_grid(resolution), adaptive=True, progress=progress)
-    return mesh
+    return mesh.drop_small_pieces(min_piece)[0]
 
 
 for _name in BUILTIN:
