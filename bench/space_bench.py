@@ -160,6 +160,22 @@ def main() -> None:
         results["interpolation"] = {"from": test[0], "to": test[1], "steps": steps}
         results_path.write_text(json.dumps(results, indent=1))
 
+    # how far the fit residual says a cloud is from the space: unseen sofas above, other
+    # shapes here (the Prior method's warning threshold sits between them)
+    if "far_clouds" not in results:
+        from blender_sdf_recon.core import shapes
+        from blender_sdf_recon.core.methods.prior import fit_frame
+
+        model, space = spaces.load(space_path)
+        far = {}
+        for shape in ("sphere", "torus", "thin_figure", "rounded_box"):
+            p, n = shapes.sample(shape, 2000, seed=0)
+            centre, scale = fit_frame(p)
+            _, info = model.fit(space, (p - centre) / scale, n, iterations=400)
+            far[shape] = info["residual"]
+        results["far_clouds"] = far
+        results_path.write_text(json.dumps(results, indent=1))
+
     # the reference preset: a short run proves it trains and saves; its cost is extrapolated
     if "reference" not in results:
         names = list(coll.train)[:8]
@@ -239,6 +255,16 @@ def report(results: dict, test: list[str], ns) -> None:
                    if k.endswith("/prior") and "error" not in r]
         lines += ["", f"Prior reconstructions with specks dropped: {sum(d > 0 for d in dropped)}"
                   f" of {len(dropped)} ({sum(dropped)} pieces in all)."]
+    far = results.get("far_clouds")
+    if far:
+        from blender_sdf_recon.core.methods.prior import RESIDUAL_WARNING
+
+        own = [r["residual"] for k, r in runs.items() if k.endswith("/prior") and "residual" in r]
+        lines += ["", f"Fit residual (mean distance of the fitted surface from the points, "
+                  f"unit-sphere units): unseen sofas {min(own):.4f}-{max(own):.4f} (every input "
+                  "kind); other shapes (2,000 points, fit frame): "
+                  + ", ".join(f"{k} {v:.4f}" for k, v in far.items())
+                  + f". The Prior warns above {RESIDUAL_WARNING}."]
     ref = results.get("reference")
     if ref:
         took = ref["seconds_2_epochs_8_shapes"]

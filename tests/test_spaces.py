@@ -88,6 +88,26 @@ def test_the_fit_frame_places_a_cloud_in_any_coordinates(trained):
 
 
 @pytest.mark.slow
+def test_a_cloud_far_from_the_space_is_warned_about(trained):
+    """Points scattered through a ball have no surface a sofa space can pass through them: the
+    residual says so and the result carries the warning; a training shape's cloud does not."""
+    coll_dir, space = trained
+    rng = np.random.default_rng(5)
+    ball = rng.normal(size=(400, 3))
+    ball *= (rng.random(400) ** (1 / 3) / np.linalg.norm(ball, axis=1))[:, None]
+    settings = core.ReconstructionSettings(method="prior", resolution=32)
+    settings.prior.space, settings.prior.iterations = str(space), 100
+    settings.remove_outliers = False
+    far = core.reconstruct(ball, None, settings)
+    assert far.stats["prior"]["residual"] > 0.01
+    assert any("far from the shape space" in w for w in far.warnings)
+    p, n = sample_surface(collection.load(coll_dir).mesh(collection.load(coll_dir).train[0]),
+                          400, seed=6)
+    near = core.reconstruct(p, n, settings)
+    assert near.stats["prior"]["residual"] < 0.01 and not near.warnings
+
+
+@pytest.mark.slow
 def test_interpolation_endpoints_are_the_training_shapes(trained, tmp_path, capsys):
     coll_dir, space = trained
     coll = collection.load(coll_dir)

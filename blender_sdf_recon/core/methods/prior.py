@@ -25,9 +25,11 @@ FRAMES = [
 ]
 
 #: mean |SDF| at the points (unit-sphere units) above which the report warns that the cloud
-#: is far from the space: about 2% of the shapes' radius, several times what clouds of shapes
-#: like the training ones leave (docs/benchmarks.md, shape spaces)
-RESIDUAL_WARNING = 0.02
+#: is far from the space: twice the largest residual of unseen sofas in a sofa space (0.0047,
+#: clean, partial and sparse alike) and below the other shapes tried (a stick figure 0.011,
+#: a sphere 0.022), though not a rounded box, which a sofa space fits at 0.0039: a shape the
+#: space can make is not "far" (bench/space_bench.py, docs/benchmarks.md, shape spaces)
+RESIDUAL_WARNING = 0.01
 
 
 @dataclass
@@ -126,8 +128,10 @@ def prepare(job) -> Prepared:
     if not residual <= RESIDUAL_WARNING:
         stats["method_warning"] = (
             f"the cloud is far from the shape space: the fitted surface misses the points by "
-            f"{residual:.3f} of the shapes' radius on average (shapes like the training ones "
+            f"{residual:.3f} on average, in units of the space's unit sphere (shapes like the "
+            f"training ones "
             f"stay under {RESIDUAL_WARNING}); the mesh shows the nearest shape the space knows")
+
     def post(mesh):
         mesh, dropped = mesh.drop_small_pieces(ps.min_piece)
         stats["prior"]["dropped_pieces"] = dropped
