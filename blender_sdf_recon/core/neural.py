@@ -203,6 +203,8 @@ class Samples:
 
         if name not in self._trees:
             self._trees[name] = cKDTree(self.points[idx])
+            if self.progress is not None:
+                self.progress.check()  # the build itself cannot be interrupted
         return self._trees[name]
 
     #: points whose samples are made at a time (and a cancel checked between): bounds the
@@ -212,10 +214,7 @@ class Samples:
     def _expand(self, idx, name, rng):
         ns, points, normals = self.ns, self.points, self.normals
         k = ns.samples_per_point
-        eps = rng.normal(0.0, ns.noise_std, size=(len(idx), k))
         near = int(round(ns.near_fraction * k)) if ns.near_fraction > 0 else 0
-        if near:
-            eps[:, :near] *= ns.near_noise_std / ns.noise_std
         x = np.empty((len(idx) * k, 3), dtype=np.float32)
         y = np.empty((len(idx) * k, 1), dtype=np.float32)
         own_points, own_normals = points[idx], normals[idx]
@@ -224,7 +223,11 @@ class Samples:
             if self.progress is not None:
                 self.progress.check()
             rows = slice(start, start + self.BLOCK)
-            e = eps[rows]
+            # drawn block by block: the same numbers as one draw of (len(idx), k), without a
+            # second-long uncancellable call on a large cloud
+            e = rng.normal(0.0, ns.noise_std, size=(len(own_points[rows]), k))
+            if near:
+                e[:, :near] *= ns.near_noise_std / ns.noise_std
             p = (own_points[rows][:, None, :] + e[..., None] * own_normals[rows][:, None, :]
                  ).reshape(-1, 3)
             target = e.reshape(-1)
