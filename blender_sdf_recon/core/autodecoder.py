@@ -194,7 +194,8 @@ _NOT_PRESET = ("preset", "seed", "device", "threads", "chunk_samples")
 _FAST = {f.name: f.default for f in fields(DeepSDFSettings) if f.name not in _NOT_PRESET}
 
 DEEPSDF_PRESETS: dict[str, dict] = {
-    # the field defaults, chosen on 64 analytic shapes (spheres, boxes, tori) on one CPU core:
+    # the field defaults, chosen in scratch runs (not a bench/ script; docs/benchmarks.md has
+    # what the preset does on sofas) on 64 analytic shapes (spheres, boxes, tori), one core:
     # a 5 x 128 ReLU decoder with a 64-number code; 8 shapes x 1024 samples per step (more,
     # smaller steps update each code more often: at the same cost, 150 epochs of 2048 samples
     # fitted both the training shapes and unseen ones worse); 300 epochs of a one-cycle

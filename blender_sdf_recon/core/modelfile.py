@@ -17,7 +17,6 @@ before building anything from it (see ``neural.load``).
 from __future__ import annotations
 
 import json
-import os
 import struct
 from pathlib import Path
 
@@ -37,24 +36,17 @@ def write(path, meta: dict, state: dict) -> Path:
     """Write ``state`` (name -> torch tensor or numpy array) with ``meta`` (JSON-serialisable)
     to ``path``: ``.safetensors`` by suffix, else a torch archive. Atomic (``.part``, then
     renamed; removed on failure)."""
+    from .pointio import _atomic
+
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".part")
-    try:
-        with open(tmp, "wb") as fh:
-            if p.suffix.lower() == ".safetensors":
-                _write_safetensors(fh, meta, state)
-            else:
-                import torch
+    with _atomic(p) as fh:
+        if p.suffix.lower() == ".safetensors":
+            _write_safetensors(fh, meta, state)
+        else:
+            import torch
 
-                torch.save({"meta": meta, "state_dict": state}, fh)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+            torch.save({"meta": meta, "state_dict": state}, fh)
     return p
 
 
@@ -85,9 +77,11 @@ def _as_numpy(tensor) -> np.ndarray:
     return tensor.detach().cpu().contiguous().numpy()
 
 
-def read(path) -> tuple[dict, dict]:
+def read(path, tensors: bool = True) -> tuple[dict, dict]:
     """(meta, state) of a model file, state as name -> numpy array; raises
-    :class:`ModelFileError` for anything that is not a model file this package wrote."""
+    :class:`ModelFileError` for anything that is not a model file this package wrote.
+    ``tensors=False``: a safetensors file's layout is checked but its tensors are not read
+    (state is empty), to tell what a file is without reading it all."""
     p = Path(path)
     if not p.is_file():
         raise ModelFileError(f"model file not found: {p}.")
@@ -95,7 +89,7 @@ def read(path) -> tuple[dict, dict]:
     with open(p, "rb") as fh:
         head = fh.read(8)
         if p.suffix.lower() == ".safetensors" or _looks_like_safetensors(head, size):
-            return _read_safetensors(p, fh, head, size)
+            return _read_safetensors(p, fh, head, size, tensors)
     if head[:4] != b"PK\x03\x04":  # torch.save writes a zip archive; anything else is not ours
         raise ModelFileError(f"{p.name}: refused to load: not a decoder saved by this add-on "
                              "(neither safetensors nor a PyTorch archive; an unknown pickle "
@@ -110,7 +104,8 @@ def _looks_like_safetensors(head: bytes, size: int) -> bool:
     return 0 < n <= size - 8 and n <= MAX_HEADER
 
 
-def _read_safetensors(p: Path, fh, head: bytes, size: int) -> tuple[dict, dict]:
+def _read_safetensors(p: Path, fh, head: bytes, size: int,
+                      tensors: bool = True) -> tuple[dict, dict]:
     def bad(why: str):
         return ModelFileError(f"{p.name}: not a readable safetensors model file: {why}.")
 
@@ -163,6 +158,8 @@ def _read_safetensors(p: Path, fh, head: bytes, size: int) -> tuple[dict, dict]:
     if at != data_size:
         raise bad(f"{data_size - at:,} bytes follow the last tensor")
     state = {}
+    if not tensors:
+        return meta, state
     for begin, end, name, dtype, shape in spans:
         fh.seek(8 + n + begin)
         raw = fh.read(end - begin)

@@ -36,25 +36,17 @@ class SpaceModel:
     load: Callable
     fit: Callable
     field: Callable
+    #: (name, **overrides) -> checked settings of preset ``name`` ("custom": the defaults)
+    make_settings: Callable | None = None
     presets: dict = field(default_factory=dict)
     requires: tuple = ("torch",)
-    #: (settings, n_shapes) -> bytes training needs at its peak (beside the samples)
-    memory: Callable | None = None
 
     def missing(self) -> list[str]:
         return [m for m in self.requires if importlib.util.find_spec(m) is None]
 
     def preset(self, name: str, **overrides):
         """Checked settings holding preset ``name``'s values, then ``overrides``."""
-        if name not in self.presets and name != "custom":
-            raise SDFReconError(f"unknown {self.label} preset '{name}'; choose one of "
-                                f"{', '.join([*self.presets, 'custom'])}.")
-        values = dict(self.presets.get(name, self.presets.get("fast", {})))
-        values.update(overrides)
-        values.setdefault("preset", name)
-        made = self.settings(**values)
-        check = getattr(made, "check", None)
-        return check() or made if check is not None else made
+        return self.make_settings(name, **overrides)
 
 
 REGISTRY: dict[str, SpaceModel] = {}
@@ -82,7 +74,7 @@ def kind_of(path) -> str:
     from .. import modelfile
 
     p = Path(path)
-    meta, _ = modelfile.read(p)
+    meta, _ = modelfile.read(p, tensors=False)  # the weights are read once, by the model
     kind = meta.get("kind") if isinstance(meta, dict) else None
     if not isinstance(kind, str) or kind not in REGISTRY:
         known = ", ".join(REGISTRY)

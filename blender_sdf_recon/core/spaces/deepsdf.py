@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from ..autodecoder import DEEPSDF_PRESETS, DeepSDFSettings
+from ..autodecoder import DEEPSDF_PRESETS, DeepSDFSettings, deepsdf_preset
 from . import SpaceModel
 
 
@@ -37,6 +37,7 @@ def field(space, code, progress=None):
 MODEL = SpaceModel(
     id="deepsdf", label="DeepSDF",
     description="Auto-decoder: one decoder and one latent code per shape (Park et al. 2019)",
-    settings=DeepSDFSettings, presets=DEEPSDF_PRESETS, train=train, load=load, fit=fit,
+    settings=DeepSDFSettings, presets=DEEPSDF_PRESETS, make_settings=deepsdf_preset,
+    train=train, load=load, fit=fit,
     field=field,
 )
