@@ -29,6 +29,17 @@ def shared(name: str) -> Path:
 
 
 @pytest.fixture
+def torch_one_thread():
+    """torch on one thread for the test, restored after: the timings and seeded trainings of the
+    torch tests do not depend on how many cores the machine has."""
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def shared_data():
     return shared
 

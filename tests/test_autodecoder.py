@@ -30,11 +30,8 @@ from blender_sdf_recon.core.progress import Progress
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def one_thread(torch_one_thread):
+    """Every test here runs torch on one thread (see conftest)."""
 
 
 SDFS = {

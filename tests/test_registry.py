@@ -80,7 +80,7 @@ def test_options_of_another_method_are_refused(tmp_path, capsys, sphere_cloud):
 
 
 def test_builtin_methods_come_from_the_registry():
-    builtin = ["tangent", "neural", "occupancy", "poisson", "prior"]
+    builtin = ["tangent", "neural", "occupancy", "poisson", "sap", "prior"]
     assert list(methods.REGISTRY) == builtin
     assert [m[0] for m in S.METHODS] == list(methods.REGISTRY)
     assert set(S.GROUPS) == set(builtin)

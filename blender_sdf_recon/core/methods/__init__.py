@@ -27,6 +27,7 @@ BUILTIN = (
     "neural",
     "occupancy",
     "poisson",
+    "sap",
     "prior",
 )
 
