@@ -9,6 +9,7 @@
     space interpolate space.safetensors --from A --to B --steps 8 --out DIR
     space info space.safetensors
     evaluate-set GEN_DIR --reference REF_DIR --json
+    compare-spaces DIR --models deepsdf onet sap --noise 0.005 0.025 --out REPORT
 
 ``space train`` also runs under ``torchrun --nproc-per-node N -m blender_sdf_recon space train
 ...``: the shapes are sharded by rank, rank 0 writes the file and prints the summary.
@@ -302,7 +303,9 @@ def cmd_space_info(ns) -> int:
         print(json.dumps(info, default=float))
     else:
         print(f"{ns.space}: {model.label} space of {len(space.names)} shapes "
-              f"(latent {space.settings.latent_dim}, preset {space.settings.preset}"
+              + (f"(latent {space.settings.latent_dim}, " if hasattr(space.settings,
+                                                                   "latent_dim") else "(")
+              + f"preset {space.settings.preset}"
               f"{', with an IM-GAN generator' if generator is not None else ''})")
     return 0
 
@@ -318,6 +321,68 @@ def cmd_evaluate_set(ns) -> int:
         print(json.dumps(result, default=lambda v: v if not isinstance(v, Path) else str(v)))
     else:
         print(setmetrics.format_table(result))
+    return 0
+
+
+# -- compare-spaces ----------------------------------------------------------------------------
+
+
+def _given_spaces(items) -> dict:
+    out = {}
+    for item in items or []:
+        model_id, sep, path = item.partition("=")
+        if not sep or not model_id or not path:
+            raise core.SDFReconError(f"--space takes MODEL=FILE (e.g. deepsdf=sofa.safetensors);"
+                                     f" got '{item}'.")
+        out[model_id] = path
+    return out
+
+
+def cmd_compare_spaces(ns) -> int:
+    collection = import_module(_pkg + ".core.collection")
+    compare = import_module(_pkg + ".core.compare")
+    spaces = import_module(_pkg + ".core.spaces")
+    for model_id in ns.models:
+        spaces.get(model_id)
+    given = _given_spaces(ns.space)
+    unknown = sorted(set(given) - set(ns.models))
+    if unknown:
+        raise core.SDFReconError(f"--space names {', '.join(unknown)}, which is not in "
+                                 "--models.")
+    overrides = {m: {"epochs": ns.epochs} for m in ns.models} if ns.epochs else None
+    coll = collection.load(ns.collection)
+    if ns.figure:
+        try:
+            import bpy  # noqa: F401  (the figure is rendered by Blender)
+        except ImportError:
+            raise core.SDFReconError("the comparison figure is rendered with Blender's bpy, "
+                                     "which this Python lacks; add --no-figure, or run it "
+                                     "with the bpy module installed.") from None
+    echo = None if ns.quiet else _echo
+    t0 = time.perf_counter()
+    report = compare.run(coll, ns.models, ns.noise, ns.methods, ns.out, preset=ns.preset,
+                         points=ns.points, resolution=ns.resolution, iterations=ns.iterations,
+                         samples=ns.samples, emd_samples=ns.emd_samples, shapes=ns.shapes,
+                         given=given, device=ns.device, fresh=ns.fresh,
+                         progress=_progress(ns), echo=echo, model_overrides=overrides)
+    pngs = []
+    if ns.figure:
+        import bpy
+
+        figure = import_module(_pkg + ".blender.figure")
+        bpy.ops.wm.read_homefile(use_empty=True)
+        pngs = figure.compare_figures(report, coll, ns.points, shapes=ns.shapes)
+    out = Path(ns.out)
+    if ns.json:
+        print(json.dumps({"table": report.table, "models": report.models,
+                          "files": [str(out / n) for n in ("table.md", "table.csv",
+                                                             "per_shape.csv")]
+                          + [str(p) for p in pngs],
+                          "seconds": round(time.perf_counter() - t0, 1)}, default=float))
+    else:
+        print((out / "table.md").read_text())
+        for p in [out / "table.md", out / "table.csv", out / "per_shape.csv", *pngs]:
+            print(p)
     return 0
 
 
@@ -442,3 +507,48 @@ def add_parsers(sub) -> None:
     es.add_argument("--json", action="store_true", help="print one JSON object")
     es.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
     es.set_defaults(func=cmd_evaluate_set)
+
+    cs = sub.add_parser("compare-spaces", help="the Shape As Points document's Table 1: "
+                        "learned spaces and per-shape methods on a collection's test shapes",
+                        description="Trains (or reuses, from OUT/models/) each model on the "
+                                    "collection's train split — ONet and SAP once per noise "
+                                    "level — reconstructs every test shape from a noisy cloud "
+                                    "of positions with every model and per-shape method, and "
+                                    "writes table.md, table.csv, per_shape.csv and a figure "
+                                    "per noise level. An interrupted run continues.")
+    cs.add_argument("collection", help="the collection folder (its test split is scored)")
+    cs.add_argument("--models", nargs="+", default=["deepsdf", "onet", "sap"],
+                    choices=list(spaces.REGISTRY), help="shape-space models (default: deepsdf "
+                    "onet sap)")
+    cs.add_argument("--noise", nargs="+", type=float, default=[0.005, 0.025],
+                    help="input noise levels, a fraction of the unit box (default: 0.005 "
+                    "0.025)")
+    cs.add_argument("--methods", nargs="*", default=["poisson", "neural", "sap"],
+                    choices=["poisson", "neural", "sap"], help="per-shape methods on the same "
+                    "inputs (default: poisson neural sap; none: give the flag alone)")
+    cs.add_argument("--out", "-o", required=True, help="the report folder")
+    cs.add_argument("--preset", default="fast", help="the models' recipe (default: fast)")
+    cs.add_argument("--epochs", type=int, default=None, help="training epochs of every model "
+                    "(default: the preset's)")
+    cs.add_argument("--space", action="append", metavar="MODEL=FILE", help="use this space "
+                    "file for MODEL instead of training (repeatable)")
+    cs.add_argument("--points", type=int, default=3000, help="points per input cloud "
+                    "(default: 3000)")
+    cs.add_argument("--shapes", type=int, default=None, help="only the first N test shapes")
+    cs.add_argument("--resolution", type=int, default=128, help="extraction grid (default: "
+                    "128)")
+    cs.add_argument("--iterations", type=int, default=400, help="code fitting steps of a "
+                    "DeepSDF space (default: 400)")
+    cs.add_argument("--samples", type=int, default=30000, help="points per surface for "
+                    "Chamfer and normals (default: 30000)")
+    cs.add_argument("--emd-samples", type=int, default=2000, help="points per surface for EMD "
+                    "(default: 2000; fewer raise its floor: two 200-point samples of one "
+                    "sofa are 0.16 apart)")
+    cs.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
+    cs.add_argument("--fresh", action="store_true", help="recompute every result (trained "
+                    "models are still reused)")
+    cs.add_argument("--figure", action=argparse.BooleanOptionalAction, default=True,
+                    help="render the comparison figures (needs bpy; default: on)")
+    cs.add_argument("--json", action="store_true", help="print one JSON summary")
+    cs.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    cs.set_defaults(func=cmd_compare_spaces)

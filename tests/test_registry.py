@@ -170,7 +170,7 @@ def test_the_panel_shows_a_registered_methods_settings(addon):
         log = draw(panels.SDF_RECON_PT_main, bpy.context)
         assert ("prop", "toy_radius") in log and ("prop", "toy_detail") not in log
         assert ("prop", "toy_detail") in draw(panels.SDF_RECON_PT_advanced, bpy.context)
-        assert any(k == "label" and "Toy needs no_such_module_for_sdf_recon" in t
+        assert any(k == "label" and "Needs no_such_module_for_sdf_recon (not installed)" in t
                    for k, t in log), log
         assert not bpy.ops.sdf_recon.reconstruct.poll()
         from blender_sdf_recon.ui import properties

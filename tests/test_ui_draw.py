@@ -119,7 +119,7 @@ def test_neural_without_torch_is_greyed_out_and_the_panel_says_why(bpy_clean, mo
     bpy.ops.mesh.primitive_ico_sphere_add()
     bpy.context.scene.sdf_recon.method = "neural"
     log = draw(panels.SDF_RECON_PT_main, bpy.context)
-    assert any(kind == "label" and "needs PyTorch" in text for kind, text in log), log
+    assert any(kind == "label" and "Needs PyTorch" in text for kind, text in log), log
     assert not bpy.ops.sdf_recon.reconstruct.poll()
     with pytest.raises(RuntimeError, match="PyTorch"):
         bpy.ops.sdf_recon.reconstruct()

@@ -112,8 +112,11 @@ def _reference_mesh(ref):
 
 
 def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
-                cell_size=400) -> FigureOutput:
-    """Build the Blender objects for ``rows``, render, clean up, write the tables."""
+                cell_size=400, caption_of=None, tables: bool = True) -> FigureOutput:
+    """Build the Blender objects for ``rows``, render, clean up, write the tables (unless
+    ``tables`` is False). ``caption_of(metrics, seconds, faces)`` writes a result's caption
+    (default :func:`caption`, which needs :func:`..core.metrics.evaluate`'s keys)."""
+    caption_of = caption_of or caption
     out = Path(out)
     has_ref = any(r.reference is not None for r in rows)
     titles = ["Input points"] + [METHOD_TITLES.get(m, m) for m in methods]
@@ -143,7 +146,7 @@ def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                 obj = objects.insert_mesh(f"fig_{method}_{r}", mesh, collection=_holding())
                 render.assign_material(obj, render.mesh_material())
                 made.append(obj)
-                cells.append(render.Cell([obj], caption(m, seconds, mesh.num_faces)))
+                cells.append(render.Cell([obj], caption_of(m, seconds, mesh.num_faces)))
             if has_ref:
                 if row.reference is not None:
                     obj = objects.insert_mesh(f"fig_reference_{r}", _reference_mesh(
@@ -166,8 +169,45 @@ def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
         holding = bpy.data.collections.get(_HOLDING)
         if holding is not None and not holding.objects:
             bpy.data.collections.remove(holding)
-    csv_path, md_path = write_tables(rows, out)
+    csv_path, md_path = write_tables(rows, out) if tables else (None, None)
     return FigureOutput(png, csv_path, md_path, rows, boxes)
+
+
+def compare_figures(report, collection, points: int, engine="WORKBENCH", cell_size=300,
+                    shapes: int | None = None) -> list[Path]:
+    """One figure per noise level of a :func:`..core.compare.run` report (REPORT/figure-σ.png):
+    the first test shapes (those whose meshes the run kept), the input cloud, every row's
+    mesh, the ground truth (Figure 3 of the Shape As Points document)."""
+    from ..core import compare
+    from ..core.collection import input_cloud
+    from ..core.pointio import read_mesh
+
+    pngs = []
+    test = list(collection.test)[: min(shapes or compare.FIGURE_SHAPES, compare.FIGURE_SHAPES)]
+    for noise in sorted({row.noise for row in report.rows}):
+        rows_here = [r for r in report.rows if r.noise == noise]
+        labels = [r.label + (" (space)" if r.kind == "space" else "") for r in rows_here]
+        fig_rows = []
+        for i, name in enumerate(test):
+            gt = collection.mesh(name)
+            pts, _ = input_cloud(gt, points, noise, compare.cloud_seed(i, noise))
+            row = FigureRow(name, pts, np.zeros_like(pts), up="z", reference=gt,
+                            reference_label="ground truth")
+            for r, label in zip(rows_here, labels, strict=True):
+                value = report.result(r, name) or {}
+                path = compare.mesh_path(report.out, r, name)
+                mesh = read_mesh(path) if path.is_file() and not value.get("failed") else None
+                if mesh is None:
+                    from ..core.mesh import Mesh
+
+                    mesh = Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+                row.results.append((label, mesh, value.get("seconds"), value))
+            fig_rows.append(row)
+        out = report.out / f"figure-{noise:g}.png"
+        render_rows(fig_rows, labels, out, engine=engine, cell_size=cell_size,
+                    caption_of=compare.caption, tables=False)
+        pngs.append(out)
+    return pngs
 
 
 _HOLDING = "SDF Recon Figure Objects"

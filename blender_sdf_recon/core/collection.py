@@ -1085,3 +1085,31 @@ def samples(collection: Collection, names: str | Sequence[str],
         result[name] = cached
     progress.update("sampling", 1.0, f"{len(wanted)} shape(s)")
     return result[wanted[0]] if single else result
+
+
+# --------------------------------------------------------------------------------------------
+# input clouds of a collection's shapes (what the ONet and SAP spaces are trained and tested on)
+
+#: points of an input cloud, as the Shape As Points and Occupancy Networks documents use
+INPUT_POINTS = 3000
+
+
+def noise_sigma(noise: float) -> float:
+    """The standard deviation, in a collection's unit-sphere frame, of input noise ``noise``
+    given in the documents' convention (a fraction of the unit box their shapes fill: 0.005,
+    0.025); a collection's shapes span about 2 units, hence twice the number."""
+    return 2.0 * float(noise)
+
+
+def input_cloud(mesh: Mesh, count: int = INPUT_POINTS, noise: float = 0.0, seed: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` points drawn by area on ``mesh`` with Gaussian noise of ``noise`` (see
+    :func:`noise_sigma`) added to the positions, and the exact normals of the faces they were
+    drawn from (positions-only methods ignore them); the same seed gives the same cloud."""
+    from .mesh import sample_surface
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5A9]))
+    points, normals = sample_surface(mesh, int(count), seed=int(rng.integers(2**31)))
+    if noise > 0:
+        points = points + rng.normal(scale=noise_sigma(noise), size=points.shape)
+    return points, normals

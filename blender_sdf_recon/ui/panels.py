@@ -118,8 +118,9 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         method = methods.REGISTRY.get(st.method)
         missing = preferences.missing_modules(method) if method is not None else []
         if missing:
-            layout.label(text=f"{method.label} needs {', '.join(missing)} (missing)",
-                         icon="ERROR")
+            # the method's name is in the menu just above; a long one ("Shape As Points")
+            # would push the line past the sidebar's width
+            layout.label(text=f"Needs {', '.join(missing)} (not installed)", icon="ERROR")
         layout.prop(st, "resolution")
         layout.prop(st, "padding")
         estimate = grid_estimate(obj, st)

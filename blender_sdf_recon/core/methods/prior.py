@@ -25,6 +25,10 @@ FRAMES = [
 ]
 
 
+#: the fitted code is reported (stats["prior"]["code"]) when it has at most this many numbers:
+#: a DeepSDF or IM-NET latent code, not the oriented points a SAP space predicts
+MAX_REPORTED_CODE = 4096
+
 
 @dataclass
 class PriorSettings:
@@ -119,8 +123,10 @@ def prepare(job) -> Prepared:
                        "nearest": info.get("nearest"),
                        "nearest_distance": info.get("nearest_distance"),
                        "iterations": info.get("iterations"), "frame": ps.frame,
-                       "centre": [float(v) for v in centre], "scale": scale,
-                       "code": [float(v) for v in np.asarray(code).ravel()]}}
+                       "centre": [float(v) for v in centre], "scale": scale}}
+    flat = np.asarray(code, dtype=np.float64).ravel()
+    if flat.size <= MAX_REPORTED_CODE:  # a latent code; not a feed-forward model's point set
+        stats["prior"]["code"] = [float(v) for v in flat]
     limit = model.residual_warning
     if limit is not None and not residual <= limit:
         stats["method_warning"] = (
