@@ -177,6 +177,7 @@ def cmd_space_interpolate(ns) -> int:
     out.mkdir(parents=True, exist_ok=True)
     progress = _progress(ns)
     model, space = spaces.load(ns.space, ns.device)
+    model.check_latent("interpolation")
     code_a, info_a = _code_for(model, space, ns.source, ns, progress)
     code_b, info_b = _code_for(model, space, ns.target, ns, progress)
     codes = autodecoder.interpolate(code_a, code_b, ns.steps)

@@ -145,6 +145,7 @@ def interpolation(space_file: str, source: str, target: str, steps: int = 8,
     if steps < 2:
         raise SDFReconError("an interpolation needs at least 2 steps (the endpoints).")
     model, space = spaces.load(bpy.path.abspath(space_file))
+    model.check_latent("interpolation")
     for name in (source, target):
         if name not in space.names:
             raise SDFReconError(f"'{name}' is not a training shape of this space; it has "

@@ -24,6 +24,7 @@ from ..errors import ModelFileError, SDFReconError
 BUILTIN = (
     "deepsdf",
     "imnet",
+    "sap",
 )
 
 
@@ -53,6 +54,17 @@ class SpaceModel:
     #: method warns that the cloud is far from the space; None: the model's residual does not
     #: tell its shapes from others (measured), so no warning is given
     residual_warning: float | None = RESIDUAL_WARNING
+    #: whether the space has a latent code per shape (training shapes by name, interpolation,
+    #: the nearest training shape); False for a feed-forward model whose "code" is what it
+    #: predicts for one cloud (SAP's oriented points)
+    latent: bool = True
+
+    def check_latent(self, what: str) -> None:
+        """Refuse ``what`` (e.g. "interpolation") for a space without latent codes."""
+        if not self.latent:
+            raise SDFReconError(f"{self.label} spaces have no latent code per shape (the model "
+                                f"predicts points for each cloud), so {what} is not possible; "
+                                "use a DeepSDF, IM-NET or ONet space.")
 
     def missing(self) -> list[str]:
         return [m for m in self.requires if importlib.util.find_spec(m) is None]

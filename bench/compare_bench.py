@@ -1,0 +1,69 @@
+"""The Shape As Points document's Table 1 on our sofas: ``compare-spaces`` on the 80-sofa
+collection of bench/space_bench.py (64 train, 16 test; made here when missing).
+
+    .venv/bin/python bench/compare_bench.py [--models deepsdf onet sap] [--noise 0.005 0.025]
+                                            [--methods poisson neural sap] [--shapes N] [--doc]
+
+Everything is the command's (``core/compare.py``): each model trained with its fast preset in
+``out/bench/compare/sofa/models/`` (or reused from there), every test sofa's 3,000-point cloud
+with noise σ, the per-shape methods on the same clouds, the figures. Results are cached in
+``out/bench/compare/sofa/results.json``, so a second run only adds what is missing. ``--doc``
+writes the table, the figure link and the training times into docs/benchmarks.md (section
+``compare``) and copies the first figure to docs/figures/compare_spaces.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+
+from common import ROOT, isolate_blender_profile, update_doc
+
+from blender_sdf_recon.core import collection, compare
+
+SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
+OUT = ROOT / "out" / "bench" / "compare" / "sofa"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", nargs="+", default=["deepsdf", "onet", "sap"])
+    ap.add_argument("--noise", nargs="+", type=float, default=[0.005, 0.025])
+    ap.add_argument("--methods", nargs="*", default=list(compare.METHODS))
+    ap.add_argument("--shapes", type=int, default=None)
+    ap.add_argument("--figure", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--doc", action="store_true")
+    ns = ap.parse_args()
+    if not (SOFAS / "collection.json").is_file():
+        collection.generate("sofa", 80, 0, SOFAS)
+    coll = collection.load(SOFAS)
+    report = compare.run(coll, ns.models, ns.noise, ns.methods, OUT, shapes=ns.shapes,
+                         echo=print)
+    md = (OUT / "table.md").read_text()
+    print(md)
+    pngs = []
+    if ns.figure:
+        isolate_blender_profile()
+        import bpy
+
+        from blender_sdf_recon.blender import figure
+
+        bpy.ops.wm.read_homefile(use_empty=True)
+        pngs = figure.compare_figures(report, coll, 3000, shapes=ns.shapes)
+        print(*pngs, sep="\n")
+    if ns.doc:
+        lines = [md, "Training (fast presets, the wall time of `space train` including its "
+                 "data; one model at a time on the machine above):", ""]
+        for key, info in report.models.items():
+            seconds = info.get("seconds")
+            lines.append(f"- {key}: {seconds:.0f} s" if seconds is not None else f"- {key}")
+        if pngs:
+            dest = ROOT / "docs" / "figures" / "compare_spaces.png"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(pngs[0], dest)
+            lines += ["", "![compare-spaces, four test sofas](figures/compare_spaces.png)"]
+        update_doc("compare", "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
