@@ -246,8 +246,10 @@ def cmd_space_generate(ns) -> int:
     progress = _progress(ns)
     model, space = spaces.load(ns.space, ns.device)
     if not getattr(space, "can_generate", False):
-        raise core.SDFReconError(f"{ns.space} has no generator; train one with 'python -m "
-                                 "blender_sdf_recon space train-gan SPACE --out GAN'.")
+        how = ("train one with 'python -m blender_sdf_recon space train-gan SPACE --out GAN'"
+               if model.id == "imnet" else
+               f"only IM-NET spaces get one (IM-GAN), not {model.label} spaces")
+        raise core.SDFReconError(f"{ns.space} has no generator; {how}.")
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
     codes = space.generate(ns.count, ns.seed)

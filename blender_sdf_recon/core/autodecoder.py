@@ -59,7 +59,7 @@ import os
 import sys
 import time
 import zipfile
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +67,16 @@ import numpy as np
 from . import modelfile
 from .errors import Cancelled, InputFileError, ModelFileError, ResourceError, SDFReconError
 from .progress import Progress, ensure
-from .settings import ACTIVATIONS, DEVICES, check_value, spec
+from .settings import ACTIVATIONS, DEVICES, spec
+from .spacefile import (
+    LatentCodes,
+    check_fields,
+    check_names,
+    defaults,
+    header,
+    make_preset,
+    read_header,
+)
 
 KIND = "deepsdf"
 LABEL = "DeepSDF"
@@ -75,12 +84,6 @@ DESCRIPTION = "Auto-decoder: one decoder and one latent code per shape (Park et 
 #: the phases train_space and fit_code report, with their share of a training job
 PHASES = {"training": 1.0}
 NEEDS = ("torch",)
-SPACE_FORMAT = "blender_sdf_recon.space"
-SPACE_VERSION = 1
-#: training shapes (codes) a space may hold: bounds a file's name list and code table
-MAX_SHAPES = 100_000
-#: characters of one shape name (names travel in the file's JSON header, which modelfile bounds)
-MAX_NAME_LENGTH = 128
 #: latent numbers (shapes x latent_dim) a space may hold (1 GB of float32)
 MAX_CODE_VALUES = 1 << 28
 #: rows a samples file (.npz) may declare for one shape
@@ -175,8 +178,7 @@ class DeepSDFSettings:
         """Raise :class:`SDFReconError` naming the first value of the wrong type, not finite,
         out of range, or inconsistent with the others (and :class:`ResourceError` for a decoder
         larger than :data:`neural.MAX_DECODER_PARAMETERS`); returns ``self``."""
-        for f in fields(self):
-            check_value(f.name, getattr(self, f.name), f.default, f.metadata)
+        check_fields(self)
         if self.skip_layer and not 0 < self.skip_layer < self.num_layers:
             raise SDFReconError(f"setting 'skip_layer' is {self.skip_layer}; it must be between "
                                 f"1 and num_layers - 1 ({self.num_layers - 1}), or 0 for none.")
@@ -191,7 +193,7 @@ class DeepSDFSettings:
 #: DeepSDFSettings fields a preset does not set: which preset, the seed, where and on how many
 #: threads it runs, and its chunk size (memory and cancel latency, not the result)
 _NOT_PRESET = ("preset", "seed", "device", "threads", "chunk_samples")
-_FAST = {f.name: f.default for f in fields(DeepSDFSettings) if f.name not in _NOT_PRESET}
+_FAST = defaults(DeepSDFSettings, _NOT_PRESET)
 
 DEEPSDF_PRESETS: dict[str, dict] = {
     # the field defaults, chosen in scratch runs (not a bench/ script; docs/benchmarks.md has
@@ -221,18 +223,7 @@ DEEPSDF_PRESETS: dict[str, dict] = {
 def deepsdf_preset(name: str, **overrides) -> DeepSDFSettings:
     """Checked :class:`DeepSDFSettings` holding preset ``name``'s values, then ``overrides``
     (``custom`` starts from the fast preset's values)."""
-    base = "fast" if name == "custom" else name
-    if base not in DEEPSDF_PRESETS:
-        raise SDFReconError(f"unknown DeepSDF preset '{name}'; choose one of "
-                            f"{', '.join(p[0] for p in PRESETS)}.")
-    values = dict(DEEPSDF_PRESETS[base])
-    known = {f.name for f in fields(DeepSDFSettings)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise SDFReconError(f"unknown DeepSDF setting(s) {', '.join(unknown)}.")
-    values.update(overrides)
-    values.setdefault("preset", name)
-    return DeepSDFSettings(**values).check()
+    return make_preset(DeepSDFSettings, DEEPSDF_PRESETS, "DeepSDF", name, **overrides)
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,7 +346,7 @@ def build_decoder(ds: DeepSDFSettings):
 # the space
 
 
-class Space:
+class Space(LatentCodes):
     """A trained shape space: the decoder, one code per training shape, the settings and the
     training history.
 
@@ -373,25 +364,6 @@ class Space:
         self.history = history or {}
         self.device = device or next(decoder.parameters()).device
         self.decoder.eval()
-
-    @property
-    def latent_dim(self) -> int:
-        return int(self.settings.latent_dim)
-
-    def code(self, name_or_index) -> np.ndarray:
-        """The training code of a shape (by name or row), as a float32 copy (latent_dim,)."""
-        if isinstance(name_or_index, str):
-            if name_or_index not in self.names:
-                raise SDFReconError(f"no training shape named '{name_or_index}' in this space.")
-            name_or_index = self.names.index(name_or_index)
-        return self.codes[int(name_or_index)].copy()
-
-    def _code(self, code) -> np.ndarray:
-        z = np.asarray(code, dtype=np.float32).reshape(-1)
-        if z.shape != (self.latent_dim,) or not np.isfinite(z).all():
-            raise SDFReconError(f"a latent code of this space is {self.latent_dim} finite "
-                                f"numbers; got shape {np.shape(code)}.")
-        return z
 
     def field(self, code, batch: int = 1 << 13, progress: Progress | None = None):
         """An extraction field for :func:`core.extract.extract_surface`: ``f(points)`` with
@@ -420,12 +392,6 @@ class Space:
         """SDF (float32 (n,)) of ``code``'s shape at ``points`` (n, 3), unit-sphere frame."""
         return self.field(code)(points)[0]
 
-    def nearest(self, code) -> tuple[str, float]:
-        """The training shape whose code is closest to ``code`` (Euclidean, latent units)."""
-        d = np.linalg.norm(self.codes - self._code(code)[None], axis=1)
-        i = int(np.argmin(d))
-        return self.names[i], float(d[i])
-
     # -- files -------------------------------------------------------------------------------
 
     def save(self, path) -> Path:
@@ -438,13 +404,7 @@ class Space:
                  for k, v in self.decoder.state_dict().items()}
         state["codes"] = self.codes
         keep = ("epoch_loss", "epochs", "steps", "seconds", "world_size", "device", "shapes")
-        meta = {
-            "format": SPACE_FORMAT, "version": SPACE_VERSION, "kind": KIND,
-            "settings": json.dumps(asdict(self.settings), sort_keys=True),
-            "names": list(self.names),
-            "history": json.dumps({k: v for k, v in self.history.items() if k in keep},
-                                  default=float),
-        }
+        meta = header(KIND, self.settings, self.names, self.history, keep)
         return modelfile.write(p, meta, state)
 
     @classmethod
@@ -489,52 +449,9 @@ class Space:
 
 def _read_meta(p: Path, meta) -> tuple[DeepSDFSettings, list[str], dict]:
     """The settings, names and history a space file declares, checked like user input."""
-    if not isinstance(meta, dict) or meta.get("format") != SPACE_FORMAT:
-        raise ModelFileError(f"{p.name}: not a shape space saved by blender_sdf_recon.")
-    if meta.get("version") != SPACE_VERSION:
-        raise ModelFileError(f"{p.name}: saved by an incompatible version (format "
-                             f"{meta.get('version')!r:.20}, this add-on reads {SPACE_VERSION}).")
-    if meta.get("kind") != KIND:
-        raise ModelFileError(f"{p.name}: a shape space of kind {meta.get('kind')!r:.40}, not "
-                             f"'{KIND}'; load it with the model it was made by.")
-    try:
-        values = json.loads(meta["settings"])
-        if not isinstance(values, dict):
-            raise ValueError("the settings are not a JSON object")
-        known = {f.name: f for f in fields(DeepSDFSettings)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ValueError(f"unknown setting(s) {', '.join(map(str, unknown))[:80]}")
-        for name, value in values.items():
-            check_value(name, value, known[name].default, known[name].metadata)
-        ds = DeepSDFSettings(**values)
-        ds.check()
-        names = _check_names(meta["names"])
-        if len(names) * ds.latent_dim > MAX_CODE_VALUES:
-            raise ValueError(f"{len(names):,} codes of {ds.latent_dim} numbers is more than "
-                             f"{MAX_CODE_VALUES:,}")
-        history = json.loads(meta.get("history", "{}"))
-        if not isinstance(history, dict):
-            history = {}
-    except ResourceError as exc:
-        raise ModelFileError(f"{p.name}: the decoder in it: {exc}") from None
-    except (KeyError, TypeError, ValueError, SDFReconError) as exc:
-        raise ModelFileError(f"{p.name}: the space's settings are damaged ({exc}).") from None
+    ds, names, history, _ = read_header(p, meta, KIND, DeepSDFSettings, what="decoder",
+                                        max_code_values=MAX_CODE_VALUES)
     return ds, names, history
-
-
-def _check_names(names) -> list[str]:
-    if not isinstance(names, list) or not names:
-        raise ValueError("the shape names are not a non-empty list")
-    if len(names) > MAX_SHAPES:
-        raise ValueError(f"{len(names):,} shapes is more than {MAX_SHAPES:,}")
-    for n in names:
-        if not isinstance(n, str) or not 0 < len(n) <= MAX_NAME_LENGTH:
-            raise ValueError(f"shape name {str(n)[:40]!r} is not text of 1 to "
-                             f"{MAX_NAME_LENGTH} characters")
-    if len(set(names)) != len(names):
-        raise ValueError("two shapes have the same name")
-    return list(names)
 
 
 # --------------------------------------------------------------------------------------------
@@ -594,7 +511,7 @@ def _check_collection(samples, names) -> list[tuple[np.ndarray, np.ndarray]]:
         raise SDFReconError(f"{len(samples)} sample sets but {len(names)} names; give one name "
                             "per shape.")
     try:
-        _check_names(list(names))
+        check_names(list(names))
     except ValueError as exc:
         raise SDFReconError(f"the shape names are not usable: {exc}.") from None
     out = []

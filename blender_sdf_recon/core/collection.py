@@ -51,6 +51,7 @@ import math
 import os
 import re
 import shutil
+import zipfile
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -1011,7 +1012,7 @@ def _read_cache(path: Path, key: str, count: int):
             if str(data["key"]) != key:
                 return None
             xyz, sdf = data["xyz"], data["sdf"]
-    except (OSError, ValueError, KeyError, EOFError, zlib.error):
+    except (OSError, ValueError, KeyError, EOFError, zlib.error, zipfile.BadZipFile):
         return None  # missing or damaged: made again
     if xyz.shape != (count, 3) or sdf.shape != (count,) or xyz.dtype != np.float32 or \
             sdf.dtype != np.float32:

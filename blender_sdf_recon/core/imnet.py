@@ -63,8 +63,9 @@ import json
 import math
 import os
 import time
+import zipfile
 import zlib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -72,12 +73,19 @@ import numpy as np
 from . import modelfile
 from .errors import ModelFileError, ResourceError, SDFReconError
 from .progress import CheckOnly, Progress, ensure
-from .settings import DEVICES, check_value, spec
+from .settings import DEVICES, spec
+from .spacefile import (
+    LatentCodes,
+    check_fields,
+    defaults,
+    header,
+    make_preset,
+    read_header,
+    settings_from,
+)
 
 KIND = "imnet"
 LABEL = "IM-NET"
-SPACE_FORMAT = "blender_sdf_recon.space"
-SPACE_VERSION = 1
 #: the document's point counts per voxel resolution (16^3; 16^3 x 2; 32^3; 32^3 x 4)
 POINT_COUNTS = {16: 4096, 32: 8192, 64: 32768, 128: 131072}
 RESOLUTIONS = tuple(POINT_COUNTS)
@@ -93,8 +101,6 @@ TRANSITION = 2.0 / 64
 LEAK = 0.02
 #: numbers the encoder, decoder and generator together may hold
 MAX_PARAMETERS = 200_000_000
-MAX_SHAPES = 100_000
-MAX_NAME_LENGTH = 128
 
 PRESETS = [
     ("fast", "Fast", "Narrow encoder and decoder, several shapes per step: minutes on a CPU for "
@@ -190,8 +196,7 @@ class IMNetSettings:
         return [max(self.min_width, self.width >> i) for i in range(self.num_layers)]
 
     def check(self) -> IMNetSettings:
-        for f in fields(self):
-            check_value(f.name, getattr(self, f.name), f.default, f.metadata)
+        check_fields(self)
         stages = self.stage_list()
         if stages != sorted(stages) or len(set(stages)) != len(stages):
             raise SDFReconError(f"setting 'stages' is {self.stages!r}; give resolutions from "
@@ -204,8 +209,7 @@ class IMNetSettings:
         return self
 
 
-_NOT_PRESET = ("preset", "seed", "device", "threads")
-_FAST = {f.name: f.default for f in fields(IMNetSettings) if f.name not in _NOT_PRESET}
+_FAST = defaults(IMNetSettings)
 
 IMNET_PRESETS: dict[str, dict] = {
     # the field defaults, chosen by bench/imnet_ablation.py on 64 sofas (one thread, equal
@@ -229,28 +233,13 @@ IMNET_PRESETS: dict[str, dict] = {
 }
 
 
-def _preset(settings_cls, presets, label, name: str, **overrides):
-    base = "fast" if name == "custom" else name
-    if base not in presets:
-        raise SDFReconError(f"unknown {label} preset '{name}'; choose one of fast, reference, "
-                            "custom.")
-    values = dict(presets[base])
-    known = {f.name for f in fields(settings_cls)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise SDFReconError(f"unknown {label} setting(s) {', '.join(unknown)}.")
-    values.update(overrides)
-    values.setdefault("preset", name)
-    return settings_cls(**values).check()
-
-
 def imnet_preset(name: str, **overrides) -> IMNetSettings:
     """Checked :class:`IMNetSettings` of preset ``name``, then ``overrides``. Giving ``epochs``
     or ``stages`` without ``stage_epochs`` clears the preset's per-stage epochs (``epochs``
     then applies to every stage)."""
     if ("epochs" in overrides or "stages" in overrides) and "stage_epochs" not in overrides:
         overrides = dict(overrides, stage_epochs="")
-    return _preset(IMNetSettings, IMNET_PRESETS, "IM-NET", name, **overrides)
+    return make_preset(IMNetSettings, IMNET_PRESETS, "IM-NET", name, **overrides)
 
 
 GAN_PRESETS_LIST = [
@@ -289,12 +278,11 @@ class GANSettings:
                         advanced=True)
 
     def check(self) -> GANSettings:
-        for f in fields(self):
-            check_value(f.name, getattr(self, f.name), f.default, f.metadata)
+        check_fields(self)
         return self
 
 
-_GAN_FAST = {f.name: f.default for f in fields(GANSettings) if f.name not in _NOT_PRESET}
+_GAN_FAST = defaults(GANSettings)
 GAN_PRESETS = {
     # chosen on the sofa and chair spaces of bench/imnet_bench.py (docs/benchmarks.md)
     "fast": _GAN_FAST,
@@ -308,7 +296,7 @@ GAN_PRESETS = {
 
 
 def gan_preset(name: str, **overrides) -> GANSettings:
-    return _preset(GANSettings, GAN_PRESETS, "IM-GAN", name, **overrides)
+    return make_preset(GANSettings, GAN_PRESETS, "IM-GAN", name, **overrides)
 
 
 # --------------------------------------------------------------------------------------------
@@ -556,7 +544,7 @@ def _read_voxels(path: Path, key: str, resolutions) -> ShapeVoxels | None:
                         (len(idx) and (idx.min() < 0 or idx.max() >= r ** 3)):
                     return None
                 points[r] = (idx, inside, near)
-    except (OSError, ValueError, KeyError, EOFError, zlib.error):
+    except (OSError, ValueError, KeyError, EOFError, zlib.error, zipfile.BadZipFile):
         return None  # missing or damaged: made again
     return ShapeVoxels(vol.reshape((ENCODER_RES,) * 3), points)
 
@@ -779,10 +767,11 @@ def encode(encoder, volumes, device, progress=None, batch: int = 8) -> np.ndarra
 # the space
 
 
-class Space:
+class Space(LatentCodes):
     """A trained IM-AE (and, after :func:`train_gan`, its IM-GAN generator)."""
 
     kind = KIND
+    code_noun = "feature"
     #: how :func:`.spaces.mesh_of` extracts this space's fields: the occupancy says only
     #: inside or outside (no distance that would let a coarse block be skipped), so blocks are
     #: refined where their corners change sign, from a coarse lattice of 64 blocks across: the
@@ -805,26 +794,8 @@ class Space:
         self.gan_history = gan_history or {}
 
     @property
-    def latent_dim(self) -> int:
-        return int(self.settings.latent_dim)
-
-    @property
     def can_generate(self) -> bool:
         return self.generator is not None
-
-    def code(self, name_or_index) -> np.ndarray:
-        if isinstance(name_or_index, str):
-            if name_or_index not in self.names:
-                raise SDFReconError(f"no training shape named '{name_or_index}' in this space.")
-            name_or_index = self.names.index(name_or_index)
-        return self.codes[int(name_or_index)].copy()
-
-    def _code(self, code) -> np.ndarray:
-        z = np.asarray(code, dtype=np.float32).reshape(-1)
-        if z.shape != (self.latent_dim,) or not np.isfinite(z).all():
-            raise SDFReconError(f"a feature of this space is {self.latent_dim} finite numbers; "
-                                f"got shape {np.shape(code)}.")
-        return z
 
     def occupancy(self, code, points, batch: int = 1 << 14, progress=None) -> np.ndarray:
         """The decoder's occupancy (float32 (n,), about 1 inside, 0 outside) at ``points``."""
@@ -854,11 +825,6 @@ class Space:
 
     def evaluate(self, code, points) -> np.ndarray:
         return self.field(code)(points)[0]
-
-    def nearest(self, code) -> tuple[str, float]:
-        d = np.linalg.norm(self.codes - self._code(code)[None], axis=1)
-        i = int(np.argmin(d))
-        return self.names[i], float(d[i])
 
     def encode_volume(self, volume) -> np.ndarray:
         v = np.asarray(volume)
@@ -897,11 +863,7 @@ class Space:
         state["codes"] = self.codes
         keep = ("epoch_loss", "stage_start_loss", "stages", "stage_epochs", "seconds",
                 "shapes", "device", "threads", "epoch_seconds")
-        meta = {"format": SPACE_FORMAT, "version": SPACE_VERSION, "kind": KIND,
-                "settings": json.dumps(asdict(self.settings), sort_keys=True),
-                "names": list(self.names),
-                "history": json.dumps({k: v for k, v in self.history.items() if k in keep},
-                                      default=float)}
+        meta = header(KIND, self.settings, self.names, self.history, keep)
         if self.generator is not None:
             meta["gan_settings"] = json.dumps(asdict(self.gan_settings), sort_keys=True)
             meta["gan_history"] = json.dumps(self.gan_history, default=float)
@@ -954,50 +916,20 @@ class Space:
                    nets.get("generator."), gs, gan_history)
 
 
-def _settings_from(cls, text):
-    values = json.loads(text)
-    if not isinstance(values, dict):
-        raise ValueError("the settings are not a JSON object")
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise ValueError(f"unknown setting(s) {', '.join(map(str, unknown))[:80]}")
-    for name, value in values.items():
-        check_value(name, value, known[name].default, known[name].metadata)
-    return cls(**values).check()
-
-
 def _read_meta(p: Path, meta):
-    from .autodecoder import _check_names
-
-    if not isinstance(meta, dict) or meta.get("format") != SPACE_FORMAT:
-        raise ModelFileError(f"{p.name}: not a shape space saved by blender_sdf_recon.")
-    if meta.get("version") != SPACE_VERSION:
-        raise ModelFileError(f"{p.name}: saved by an incompatible version (format "
-                             f"{meta.get('version')!r:.20}, this add-on reads {SPACE_VERSION}).")
-    if meta.get("kind") != KIND:
-        raise ModelFileError(f"{p.name}: a shape space of kind {meta.get('kind')!r:.40}, not "
-                             f"'{KIND}'.")
-    try:
-        s = _settings_from(IMNetSettings, meta["settings"])
-        names = _check_names(meta["names"])
-        if len(names) * s.latent_dim > (1 << 28):
-            raise ValueError("too many features")
-        gs = None
-        if "gan_settings" in meta:
-            gs = _settings_from(GANSettings, meta["gan_settings"])
-            n = gs.noise_dim * gs.width + gs.width * gs.width + gs.width * s.latent_dim
-            if n > MAX_PARAMETERS:
-                raise ResourceError(f"its generator has {n:,} weights, more than "
-                                    f"{MAX_PARAMETERS:,}")
-        history = json.loads(meta.get("history", "{}"))
+    def generator(meta, s, names):
+        if "gan_settings" not in meta:
+            return None, {}
+        gs = settings_from(GANSettings, meta["gan_settings"])
+        n = gs.noise_dim * gs.width + gs.width * gs.width + gs.width * s.latent_dim
+        if n > MAX_PARAMETERS:
+            raise ResourceError(f"its generator has {n:,} weights, more than "
+                                f"{MAX_PARAMETERS:,}")
         gan_history = json.loads(meta.get("gan_history", "{}"))
-        history = history if isinstance(history, dict) else {}
-        gan_history = gan_history if isinstance(gan_history, dict) else {}
-    except ResourceError as exc:
-        raise ModelFileError(f"{p.name}: the networks in it: {exc}") from None
-    except (KeyError, TypeError, ValueError, SDFReconError) as exc:
-        raise ModelFileError(f"{p.name}: the space's settings are damaged ({exc}).") from None
+        return gs, gan_history if isinstance(gan_history, dict) else {}
+
+    s, names, history, (gs, gan_history) = read_header(
+        p, meta, KIND, IMNetSettings, max_code_values=1 << 28, extra=generator)
     return s, names, history, gs, gan_history
 
 

@@ -65,7 +65,7 @@ import json
 import os
 import time
 import zlib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -73,12 +73,17 @@ import numpy as np
 from . import modelfile
 from .errors import ModelFileError, ResourceError, SDFReconError
 from .progress import CheckOnly, ensure
-from .settings import DEVICES, check_value, spec
+from .settings import DEVICES, spec
+from .spacefile import (
+    check_fields,
+    defaults,
+    header,
+    make_preset,
+    read_header,
+)
 
 KIND = "sap"
 LABEL = "SAP"
-SPACE_FORMAT = "blender_sdf_recon.space"
-SPACE_VERSION = 1
 #: half the side of the Poisson grid's and the encoder's cube (:func:`.spaces.unit_grid`'s
 #: default padding around the unit sphere)
 BOX = 1.05
@@ -155,8 +160,7 @@ class SapNetSettings:
                         "rule)", min=0, max=1024, label="Threads", advanced=True)
 
     def check(self) -> SapNetSettings:
-        for f in fields(self):
-            check_value(f.name, getattr(self, f.name), f.default, f.metadata)
+        check_fields(self)
         step = 1 << (self.unet_levels - 1)
         if self.encoder_grid % step:
             raise SDFReconError(f"setting 'encoder_grid' is {self.encoder_grid}; with "
@@ -170,8 +174,7 @@ class SapNetSettings:
         return self
 
 
-_NOT_PRESET = ("preset", "seed", "device", "threads")
-_FAST = {f.name: f.default for f in fields(SapNetSettings) if f.name not in _NOT_PRESET}
+_FAST = defaults(SapNetSettings)
 
 SAPNET_PRESETS: dict[str, dict] = {
     # the field defaults, sized for one thread of a 2-core CPU by equal-time runs on the
@@ -198,9 +201,8 @@ SAPNET_PRESETS: dict[str, dict] = {
 
 def sapnet_preset(name: str, **overrides) -> SapNetSettings:
     """Checked :class:`SapNetSettings` of preset ``name``, then ``overrides``."""
-    from .imnet import _preset
 
-    return _preset(SapNetSettings, SAPNET_PRESETS, "SAP", name, **overrides)
+    return make_preset(SapNetSettings, SAPNET_PRESETS, "SAP", name, **overrides)
 
 
 def _linear(i: int, o: int, bias: bool = True) -> int:
@@ -702,11 +704,7 @@ class Space:
         state = {k: v.detach().cpu().contiguous() for k, v in self.net.state_dict().items()}
         keep = ("epoch_loss", "epoch_seconds", "start_loss", "seconds", "shapes", "device",
                 "threads")
-        meta = {"format": SPACE_FORMAT, "version": SPACE_VERSION, "kind": KIND,
-                "settings": json.dumps(asdict(self.settings), sort_keys=True),
-                "names": list(self.names),
-                "history": json.dumps({k: v for k, v in self.history.items() if k in keep},
-                                      default=float)}
+        meta = header(KIND, self.settings, self.names, self.history, keep)
         return modelfile.write(p, meta, state)
 
     @classmethod
@@ -739,26 +737,7 @@ class Space:
 
 
 def _read_meta(p: Path, meta):
-    from .autodecoder import _check_names
-    from .imnet import _settings_from
-
-    if not isinstance(meta, dict) or meta.get("format") != SPACE_FORMAT:
-        raise ModelFileError(f"{p.name}: not a shape space saved by blender_sdf_recon.")
-    if meta.get("version") != SPACE_VERSION:
-        raise ModelFileError(f"{p.name}: saved by an incompatible version (format "
-                             f"{meta.get('version')!r:.20}, this add-on reads {SPACE_VERSION}).")
-    if meta.get("kind") != KIND:
-        raise ModelFileError(f"{p.name}: a shape space of kind {meta.get('kind')!r:.40}, not "
-                             f"'{KIND}'.")
-    try:
-        s = _settings_from(SapNetSettings, meta["settings"])
-        names = _check_names(meta["names"])
-        history = json.loads(meta.get("history", "{}"))
-        history = history if isinstance(history, dict) else {}
-    except ResourceError as exc:
-        raise ModelFileError(f"{p.name}: the network in it: {exc}") from None
-    except (KeyError, TypeError, ValueError, SDFReconError) as exc:
-        raise ModelFileError(f"{p.name}: the space's settings are damaged ({exc}).") from None
+    s, names, history, _ = read_header(p, meta, KIND, SapNetSettings, what="network")
     return s, names, history
 
 

@@ -37,7 +37,8 @@ class PriorSettings:
                       cli="--space")
     iterations: int = spec(400, "Optimisation steps of the latent code (an IM-NET space "
                            "starts from the feature its encoder gives the cloud's voxels; 0 "
-                           "keeps that feature; a DeepSDF space needs at least 1)", min=0,
+                           "keeps that feature; a DeepSDF space needs at least 1; ONet and "
+                           "SAP spaces encode the cloud in one pass and ignore it)", min=0,
                            max=100000, label="Iterations")
     frame: str = spec("fit", "How the cloud is placed in the space's frame", choices=FRAMES,
                       label="Frame")
@@ -152,8 +153,8 @@ def memory(n_points: int, grid_bytes: int, settings) -> dict:
 
 METHOD = Method(
     id="prior", label="Prior",
-    description="Fit a learned shape space (DeepSDF or IM-NET) to the points: completes "
-                "sparse and partial scans (needs torch and a space file)",
+    description="Fit a learned shape space (DeepSDF, IM-NET, ONet or SAP) to the points: "
+                "completes sparse and partial scans (needs torch and a space file)",
     settings=PriorSettings, prepare=prepare, memory=memory, requires=("torch",),
     needs_normals=False, grid=make_grid, check=check, exclusive=("space",),
     phases={"cleaning": 0.02, "normals": 0.02, "loading": 0.03, "fitting": 0.6,

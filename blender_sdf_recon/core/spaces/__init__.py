@@ -24,6 +24,7 @@ from ..errors import ModelFileError, SDFReconError
 BUILTIN = (
     "deepsdf",
     "imnet",
+    "onet",
     "sap",
 )
 
