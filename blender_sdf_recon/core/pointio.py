@@ -8,9 +8,12 @@ line, what was wrong and how to fix it.
 Hostile files are bounded by what they hold: only regular files are read (a FIFO or a device
 such as ``/dev/zero`` is refused, symlinks are followed first), never more bytes than the file's
 size, and every count in a PLY header or a face list is checked against the bytes that are really
-there before anything is allocated. Large files stream: text is parsed in chunks of a few MB
-into arrays sized from a first pass that counts the lines, and binary PLY is read record block by
-record block, so reading peaks at about the size of the arrays returned plus one chunk.
+there before anything is allocated. Large files stream: text is parsed a chunk of whole lines
+at a time (``CHUNK_BYTES``) into arrays allocated once, sized from a first pass that counts the
+lines; PLY vertices go straight into the (N, 3) arrays returned, binary ones copied column by
+column from a memory map of one block of records at a time; validation and the normalising of
+normals go block by block in place. Reading peaks at about the arrays returned plus a few
+chunks (bench/io_bench.py, "Peak memory of reading").
 
 Writers keep full precision (positions as PLY ``double``, 17 significant digits in text), so
 georeferenced coordinates (x ~ 5e5, y ~ 4e6 and beyond) survive a round trip, and a file appears
@@ -20,6 +23,7 @@ complete or not at all (written to ``.part``, then renamed; the ``.part`` is rem
 from __future__ import annotations
 
 import io
+import mmap
 import os
 import re
 import stat
@@ -40,9 +44,9 @@ MESH_SUFFIXES = (".ply", ".obj")
 ESTIMATE_HINT = ("estimate them with --estimate-normals (CLI) or 'Estimate Normals' in the "
                  "SDF Recon panel")
 #: bytes of text parsed at a time (whole lines)
-CHUNK_BYTES = 1 << 22
-#: binary PLY records read at a time
-CHUNK_RECORDS = 1 << 20
+CHUNK_BYTES = 1 << 20
+#: rows checked and normalised at a time by validate_cloud
+VALIDATE_ROWS = 1 << 16
 
 
 @dataclass
@@ -93,15 +97,44 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
     if len(points) == 0:
         raise InputFileError(path, "no points found (the file is empty or holds only comments). "
                              "Expected one point per line: x y z nx ny nz.")
-    bad = ~np.isfinite(points).all(axis=1)
     if normals is not None:
+        given = normals
         normals = np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3)
         if len(normals) != len(points):
             raise InputFileError(path, f"{len(points)} points but {len(normals)} normals; give "
                                  "one normal per point.")
-        bad |= ~np.isfinite(normals).all(axis=1)
-    if bad.any():
-        rows = np.nonzero(bad)[0]
+        if not own and np.may_share_memory(given, normals):
+            normals = normals.copy()
+    # one pass, block by block: temporaries of the whole cloud (isfinite, abs) would cost more
+    # than the normals themselves, and a second pass more time (bench/io_bench.py, "Peak
+    # memory of reading"). Normals are normalised in place as the pass goes; a file with a
+    # problem raises before they are returned, and the caller's arrays are copies unless `own`.
+    bad_rows, zero_rows = [], []
+    for start in range(0, len(points), VALIDATE_ROWS):
+        stop = start + VALIDATE_ROWS
+        bad = None
+        if not np.isfinite(points[start:stop]).all():
+            bad = ~np.isfinite(points[start:stop]).all(axis=1)
+        if normals is not None:
+            block = normals[start:stop]
+            if not np.isfinite(block).all():
+                bad_normals = ~np.isfinite(block).all(axis=1)
+                bad = bad_normals if bad is None else bad | bad_normals
+            size = np.abs(block)
+            # the largest component (exactly what .max(axis=1) gives, several times faster)
+            scale = np.maximum(np.maximum(size[:, 0], size[:, 1]), size[:, 2])
+            zero = ~(scale > 0)
+            if zero.any():
+                zero_rows.append(np.nonzero(zero)[0] + start)
+            elif bad is None and not bad_rows and not zero_rows:
+                # divide by the largest component first, so that no square overflows
+                # (or underflows)
+                block /= scale[:, None]
+                block /= np.sqrt(np.einsum("ij,ij->i", block, block))[:, None]
+        if bad is not None:
+            bad_rows.append(np.nonzero(bad)[0] + start)
+    if bad_rows:
+        rows = np.concatenate(bad_rows)
         lines = line_of(rows)
         raise InputFileError(path, f"{len(rows)} point(s) contain NaN or infinite values "
                              f"({what_line} {_describe_lines(lines)}). Remove or fix those "
@@ -110,21 +143,13 @@ def validate_cloud(points: np.ndarray, normals: np.ndarray | None, path=None,
         if require_normals:
             raise MissingNormalsError(path, "the points have no normals (3 numbers per line: x y z)"
                                       f". This method needs oriented normals: {ESTIMATE_HINT}.")
-    else:
-        # divide by the largest component first, so that no square overflows (or underflows)
-        scale = np.abs(normals).max(axis=1)
-        zero = ~(scale > 0)
-        if zero.any():
-            rows = np.nonzero(zero)[0]
-            lines = line_of(rows)
-            raise InputFileError(path, f"{len(rows)} normal(s) have zero length ({what_line} "
-                                 f"{_describe_lines(lines)}). Give those points a direction, "
-                                 "remove them, or estimate normals instead.",
-                                 line=int(lines[0]) if at_line else None)
-        unit_normals = normals if own else normals.copy()
-        unit_normals /= scale[:, None]
-        unit_normals /= np.sqrt(np.einsum("ij,ij->i", unit_normals, unit_normals))[:, None]
-        normals = unit_normals
+    elif zero_rows:
+        rows = np.concatenate(zero_rows)
+        lines = line_of(rows)
+        raise InputFileError(path, f"{len(rows)} normal(s) have zero length ({what_line} "
+                             f"{_describe_lines(lines)}). Give those points a direction, "
+                             "remove them, or estimate normals instead.",
+                             line=int(lines[0]) if at_line else None)
     if len(points) < min_points:
         raise InputFileError(path, f"only {len(points)} point(s); at least {min_points} are "
                              "needed to reconstruct a surface.")
@@ -251,8 +276,9 @@ class _TextChunks:
     """Whole lines of a text file, a few MB at a time: (first line number, bytes)."""
 
     def __init__(self, p: Path, fh, size: int, start: int = 0, first_line: int = 1,
-                 chunk: int = CHUNK_BYTES):
-        self.p, self.fh, self.size, self.chunk = p, fh, size, chunk
+                 chunk: int | None = None):
+        self.p, self.fh, self.size = p, fh, size
+        self.chunk = CHUNK_BYTES if chunk is None else chunk
         self.pos, self.line = start, first_line
 
     def __iter__(self):
@@ -274,15 +300,22 @@ class _TextChunks:
             yield start_line, start_pos, data
 
 
-def _count_lines(fh, size: int, start: int = 0) -> int:
+def _count_lines(fh, size: int, start: int = 0, progress=None) -> int:
+    """An upper bound of the lines from ``start``: a cheap first pass over the bytes, so that
+    the arrays are allocated once at their final size (bench/io_bench.py, "Sizing the
+    arrays")."""
     fh.seek(start)
     count, left = 0, size - start
+    buffer = bytearray(min(CHUNK_BYTES, max(left, 1)))
+    view = memoryview(buffer)
     while left > 0:
-        data = fh.read(min(CHUNK_BYTES, left))
-        if not data:
+        got = fh.readinto(view[:min(len(buffer), left)])
+        if not got:
             break
-        count += data.count(b"\n")
-        left -= len(data)
+        count += buffer.count(b"\n", 0, got)
+        left -= got
+        if progress is not None:
+            progress.check()
     return count + 1
 
 
@@ -326,7 +359,7 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
     holding the point count), whose positions are read when normals will be estimated."""
     p, size = _check_path(path)
     with _open(p) as fh:
-        lines_upper = _count_lines(fh, size)
+        lines_upper = _count_lines(fh, size, progress=progress)
         chunks = iter(_TextChunks(p, fh, size))
         points = normals = None
         filled = 0
@@ -343,9 +376,11 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
                 columns, skip_first_row = _text_columns(p, first, require_normals)
                 first_line = first[0][0]
                 if columns == 6 or (columns in (3, 4, 7) and not require_normals):
-                    points = np.empty((lines_upper, 3), dtype=np.float64)
+                    # a data line holds at least `columns` one-digit numbers and separators
+                    rows_upper = min(lines_upper, (size - offset + 1) // (2 * columns) + 1)
+                    points = np.empty((rows_upper, 3), dtype=np.float64)
                     if columns == 6:
-                        normals = np.empty((lines_upper, 3), dtype=np.float64)
+                        normals = np.empty((rows_upper, 3), dtype=np.float64)
                 else:
                     _diagnose(p, data, start_line, None)  # a bad line comes first
                     raise _column_error(p, columns, first_line, require_normals)
@@ -390,8 +425,15 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
 
 
 def _shrink(array: np.ndarray, n: int) -> np.ndarray:
-    """The first ``n`` rows; a copy when most of the buffer would be wasted."""
-    return array[:n].copy() if n < 0.9 * len(array) else array[:n]
+    """The first ``n`` rows, without a copy: a copy would double the peak for a file with many
+    comment or blank lines (the rows never written were never touched, so cost no memory)."""
+    if n == len(array):
+        return array
+    if array.flags.owndata and array.flags.c_contiguous:
+        # in place (realloc): the reader holds the only reference, no view of it is alive
+        array.resize((n,) + array.shape[1:], refcheck=False)
+        return array
+    return array[:n].copy()
 
 
 def _text_columns(p: Path, first: list, require_normals: bool) -> tuple[int, bool]:
@@ -565,9 +607,10 @@ def _too_many(p: Path, el: _PlyElement, most: int, what: str):
 class _PlyReader:
     """The elements of one PLY file, in order, each read only as far as it is needed."""
 
-    def __init__(self, p: Path, progress=None):
+    def __init__(self, p: Path, progress=None, phase: str | None = None):
         self.p = p
         self.progress = progress
+        self.phase = phase
         self.path, self.size = _check_path(p)
 
     def read(self, want: dict[str, tuple]) -> dict:
@@ -614,22 +657,36 @@ class _PlyReader:
             end = pos + el.count * dtype.itemsize
             if keep is None:  # not wanted: its size is known, skip it
                 return {}, end
-            names = [n for n, _ in el.properties if keep == "*" or n in keep]
-            cols = {name: np.empty(el.count, dtype=np.float64) for name in names}
-            fh.seek(pos)
+            cols = _destinations(keep, el, el.count)
+            per_block = max(1, CHUNK_BYTES // max(dtype.itemsize, 1))
             done = 0
             while done < el.count:
-                n = min(CHUNK_RECORDS, el.count - done)
-                block = np.fromfile(fh, dtype=dtype, count=n)
-                if len(block) != n:
-                    raise InputFileError(p, f"the '{el.name}' data is truncated.")
-                with np.errstate(invalid="ignore", over="ignore"):
-                    for name in names:
-                        cols[name][done:done + n] = block[name]
+                n = min(per_block, el.count - done)
+                self._copy_records(fh, el, pos + done * dtype.itemsize, dtype, n, cols, done)
                 done += n
-                self._check()
+                self._report(pos + done * dtype.itemsize)
             return cols, end
         return self._binary_lists(fh, el, pos, endian, keep)
+
+    def _copy_records(self, fh, el, start: int, dtype, n: int, cols: dict, done: int):
+        """Copy the wanted columns of ``n`` records at byte ``start`` into ``cols`` from rows
+        ``done`` on: from a memory map of just those bytes (nothing read twice, and the pages
+        leave the process with the map), or by a plain read where the file cannot be mapped."""
+        base = start - start % mmap.ALLOCATIONGRANULARITY
+        try:
+            mapped = mmap.mmap(fh.fileno(), start + n * dtype.itemsize - base, offset=base,
+                               access=mmap.ACCESS_READ)
+        except (OSError, ValueError):  # a file system without mmap, or the file shrank
+            fh.seek(start)
+            raw = fh.read(n * dtype.itemsize)
+            if len(raw) != n * dtype.itemsize:
+                raise InputFileError(self.p, f"the '{el.name}' data is truncated.") from None
+            _copy_columns(np.frombuffer(raw, dtype=dtype, count=n), cols, done)
+            return
+        block = np.frombuffer(mapped, dtype=dtype, count=n, offset=start - base)
+        _copy_columns(block, cols, done)
+        del block  # the map cannot close while a view of it lives
+        mapped.close()
 
     def _binary_lists(self, fh, el, pos, endian, keep):
         p = self.p
@@ -689,7 +746,13 @@ class _PlyReader:
             raise _too_many(p, el, self.size - pos, "one line each")
         n_props = len(el.properties)
         fixed = not el.has_lists
-        cols = {name: [] for name, _ in el.properties}
+        if fixed:
+            # a record is one line of n_props numbers and separators, at least 2 bytes each:
+            # no more records fit, so the columns are allocated once, not concatenated
+            room = min(el.count, (self.size - pos + 1) // max(2 * n_props, 1))
+            cols = _destinations(keep, el, room)
+        else:
+            cols = {name: [] for name, _ in el.properties}
         got = 0
         fh.seek(pos)
         for start_line, offset, data in _TextChunks(p, fh, self.size, pos, line):
@@ -699,20 +762,20 @@ class _PlyReader:
             lines_here = data.count(b"\n") + (0 if data.endswith(b"\n") or not data else 1)
             if fixed:
                 rows = self._ascii_rows(data, start_line, n_props, el)
+                if got + len(rows) > room:
+                    break  # cannot happen (see room); reported as truncated below
                 for i, (name, _) in enumerate(el.properties):
-                    cols[name].append(rows[:, i])
+                    if name in cols:
+                        cols[name][got:got + len(rows)] = rows[:, i]
             else:
                 self._ascii_lists(data, start_line, el, cols)
             got += lines_here
             pos, line = offset + len(data), start_line + lines_here
-            self._check()
+            self._report(pos)
         if got < el.count:
             raise InputFileError(p, f"the '{el.name}' data is truncated: the header says "
                                  f"{el.count:,} records, the file has {got:,}.")
-        if fixed:
-            cols = {name: (np.concatenate(parts) if parts else np.empty(0))
-                    for name, parts in cols.items()}
-        else:
+        if not fixed:
             cols = _lists_to_arrays(cols)
         return cols, pos, line
 
@@ -771,6 +834,62 @@ class _PlyReader:
         if self.progress is not None:
             self.progress.check()
 
+    def _report(self, pos: int):
+        """Between blocks: the fraction of the file read when reading points (a mesh's caller
+        keeps its own phase), and a cancel honoured either way."""
+        if self.progress is None:
+            return
+        if self.phase is not None:
+            self.progress.update(self.phase, pos / max(self.size, 1))
+        else:
+            self.progress.check()
+
+
+class _VertexArrays:
+    """Where a PLY vertex element goes: x y z straight into one (N, 3) float64 array and the
+    normals (nx ny nz, else normal_x normal_y normal_z) into another, allocated once when the
+    count is known, so that no column is held twice (the reader's ``want`` for 'vertex')."""
+
+    def __init__(self, normals: bool = True):
+        self.want_normals = normals
+        self.points = self.normals = None
+
+    def columns(self, el: _PlyElement, rows: int) -> dict | None:
+        """{property: a writable float64 column of ``rows``}, or None (lists, or no x y z:
+        read the general way, which raises the right error)."""
+        names = {name for name, _ in el.properties}
+        if el.has_lists or not names >= {"x", "y", "z"}:
+            return None
+        self.points = np.empty((rows, 3), dtype=np.float64)
+        cols = {axis: self.points[:, i] for i, axis in enumerate("xyz")}
+        for triple in (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z")):
+            if self.want_normals and names >= set(triple):
+                self.normals = np.empty((rows, 3), dtype=np.float64)
+                cols.update({name: self.normals[:, i] for i, name in enumerate(triple)})
+                break
+        return cols
+
+
+def _destinations(keep, el: _PlyElement, rows: int) -> dict:
+    """{property: float64 column of ``rows``} for the wanted properties of a fixed-size
+    element (none when the element is not wanted, only passed over): views into a
+    :class:`_VertexArrays` when that is what is wanted."""
+    if keep is None:
+        return {}
+    if isinstance(keep, _VertexArrays):
+        cols = keep.columns(el, rows)
+        if cols is not None:
+            return cols
+        keep = _VERTEX_PROPS
+    return {name: np.empty(rows, dtype=np.float64) for name, _ in el.properties
+            if keep == "*" or name in keep}
+
+
+def _copy_columns(block: np.ndarray, cols: dict, done: int) -> None:
+    with np.errstate(invalid="ignore", over="ignore"):
+        for name, column in cols.items():
+            column[done:done + len(block)] = block[name]
+
 
 def _lists_to_arrays(cols: dict) -> dict:
     out = {}
@@ -819,10 +938,14 @@ def _triangulate(polys) -> np.ndarray:
 
 def read_points_ply(path, require_normals: bool = True, progress=None) -> PointCloud:
     """Vertices of a PLY file (ASCII or binary) as a point cloud; faces and extras ignored."""
-    reader = _PlyReader(Path(path), progress)
-    data = reader.read({"vertex": _VERTEX_PROPS})
+    reader = _PlyReader(Path(path), progress, phase="reading")
+    vertices = _VertexArrays(normals=True)
+    data = reader.read({"vertex": vertices})
     p = reader.path
-    pts, normals = _ply_vertices(p, data)
+    if vertices.points is not None:
+        pts, normals = vertices.points, vertices.normals
+    else:
+        pts, normals = _ply_vertices(p, data)
     if normals is None and require_normals:
         raise MissingNormalsError(p, "the PLY vertices have no normals (nx ny nz). This method "
                                   f"needs oriented normals: {ESTIMATE_HINT}.")
@@ -892,8 +1015,9 @@ def read_mesh(path, progress=None) -> Mesh:
     suffix = p.suffix.lower()
     if suffix == ".ply":
         reader = _PlyReader(p, progress)
-        data = reader.read({"vertex": ("x", "y", "z"), "face": "*"})
-        verts, _ = _ply_vertices(p, data)
+        vertices = _VertexArrays(normals=False)
+        data = reader.read({"vertex": vertices, "face": "*"})
+        verts = vertices.points if vertices.points is not None else _ply_vertices(p, data)[0]
         face = data.get("face", {})
         polys = face.get("vertex_indices", face.get("vertex_index"))
         if polys is None or len(polys) == 0:
