@@ -39,6 +39,8 @@ RECIPES = [
      _FAST | {"stages": "16,32,64", "shapes_per_batch": 8, "points_per_shape": 2048}, True),
     ("progressive, void weight 1 (unweighted)",
      _FAST | {"stages": "16,32,64", "void_weight": 1.0}, True),
+    ("straight to 64^3, inside weight 10", _FAST | {"stages": "64", "inside_weight": 10.0},
+     False),
 ]
 TARGET_LOSS = 0.05
 #: test points per shape: uniform over the 64^3 volume (what a reconstruction is judged on)
@@ -106,6 +108,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "imnet" / "ablation.json"))
     ap.add_argument("--budget", type=float, default=180.0)
     ap.add_argument("--only", nargs="*", default=None, help="recipe numbers to run")
+    ap.add_argument("--section", default="imnet-ablation", help="docs/benchmarks.md section "
+                    "the table goes to (another collection: another section)")
     ns = ap.parse_args()
     out = Path(ns.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -146,9 +150,11 @@ def main() -> None:
         rows.append([r["name"], f"{loss_at(c, b / 4):.4f}", f"{loss_at(c, b / 2):.4f}",
                      f"{loss_at(c, b):.4f}", f"{last[3]:.3f}", f"{c[common - 1][3]:.3f}",
                      f"{last[4]:.4f}", "-" if reach is None else f"{reach} s", str(len(c))])
-    md = ("### IM-AE recipes at equal training time\n\n"
-          f"IM-AE recipes on 64 sofas at equal training time ({ns.budget:.0f} s, one thread; "
-          "evaluation excluded). Test: the 16 unseen sofas, each encoded from its 64^3 "
+    kind = f"{coll.family or coll_dir.name}s"
+    md = (f"### IM-AE recipes at equal training time ({kind})\n\n"
+          f"IM-AE recipes on {len(train)} {kind} at equal training time ({ns.budget:.0f} s, "
+          f"one thread; evaluation excluded). Test: the {len(test)} unseen {kind}, each "
+          "encoded from its 64^3 "
           f"voxels; volume MSE and IoU of the occupancy at {VOLUME_POINTS:,} voxel centres "
           "drawn uniformly from its 64^3 volume (what a reconstruction is judged on), and the "
           "training loss over its 64^3 sample points, which all lie within 3 voxels of the "
@@ -159,7 +165,7 @@ def main() -> None:
                    f"IoU at {3 * common} epochs", "band loss at end",
                    f"time to MSE {TARGET_LOSS}", "evaluations"], rows))
     print(md)
-    update_doc("imnet-ablation", md)
+    update_doc(ns.section, md)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,7 +59,7 @@ def test_the_command_writes_both_tables_and_the_scores(tiny, capsys):
     with (out / "table.csv").open() as fh:
         table = list(csv.DictReader(fh))
     assert [(r["key"], r["failed"]) for r in table] == [
-        ("deepsdf@0.005", "0"), ("poisson@0.005", "0"), ("deepsdf@0.025", "0"),
+        ("deepsdf-space@0.005", "0"), ("poisson@0.005", "0"), ("deepsdf-space@0.025", "0"),
         ("poisson@0.025", "0")]
     with (out / "per_shape.csv").open() as fh:
         per_shape = list(csv.DictReader(fh))
@@ -131,8 +132,12 @@ def test_models_with_a_noise_setting_train_once_per_noise_level():
     assert compare.trains_per_noise(fake)
     assert not compare.trains_per_noise(spaces.get("deepsdf"))
     rows = compare.plan(["deepsdf"], [0.005, 0.025], ["poisson", "sap"])
-    assert [r.key for r in rows] == ["deepsdf@0.005", "poisson@0.005", "sap@0.005",
-                                     "deepsdf@0.025", "poisson@0.025", "sap@0.025"]
+    assert [r.key for r in rows] == ["deepsdf-space@0.005", "poisson@0.005", "sap@0.005",
+                                     "deepsdf-space@0.025", "poisson@0.025", "sap@0.025"]
+    # a learned space and a per-shape method of the same id keep apart (results, meshes)
+    both = compare.plan(["sap"], [0.005], ["sap"])
+    assert len({r.key for r in both}) == 2
+    assert len({compare.mesh_path(Path("r"), r, "s") for r in both}) == 2
 
 
 def test_every_row_gets_the_same_cloud():

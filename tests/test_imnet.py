@@ -109,6 +109,19 @@ def test_sampler_counts_per_resolution_and_the_band():
             assert near.sum() == band_total  # every band voxel, then others up to the count
 
 
+def test_point_weights_band_void_and_inside():
+    """band 1, void ``void_weight``; an inside point's weight is multiplied by
+    ``inside_weight`` (1 by default: the document's loss)."""
+    sv = imnet.shape_voxels(sphere_sdf(0.3), (32,), seed=0, name="w")
+    _, inside, near = sv.points[32]
+    for factor in (1.0, 4.0):
+        s = imnet.imnet_preset("fast", void_weight=0.25, inside_weight=factor)
+        w = imnet._Batcher([sv], 32, s, "cpu").weight[0].numpy()
+        want = np.where(near, 1.0, 0.25) * np.where(inside, factor, 1.0)
+        assert np.array_equal(w, want.astype(np.float32))
+        assert {1.0, 0.25} <= set(np.unique(w[~inside]))
+
+
 def test_small_shape_fills_up_with_void_points():
     sv = imnet.shape_voxels(sphere_sdf(0.15), (32,), seed=0, name="small")
     idx, inside, near = sv.points[32]

@@ -56,7 +56,7 @@ FIGURE_SHAPES = 4
 class Row:
     """One row of the table: a learned space or a per-shape method at one noise level."""
 
-    key: str  #: unique, e.g. "onet@0.005"
+    key: str  #: unique: "onet-space@0.005" (a learned space), "sap@0.005" (a method)
     label: str  #: what the table shows
     kind: str  #: "space" or "method"
     id: str  #: the model or method id
@@ -93,7 +93,8 @@ def plan(models, noises, methods) -> list[Row]:
     for noise in noises:
         for model_id in models:
             model = spaces.get(model_id)
-            rows.append(Row(f"{model_id}@{_noise_text(noise)}", model.label, "space",
+            # "-space": a model and a method may share an id (sap)
+            rows.append(Row(f"{model_id}-space@{_noise_text(noise)}", model.label, "space",
                             model_id, float(noise)))
         for method_id in methods:
             if method_id not in METHOD_SETTINGS:

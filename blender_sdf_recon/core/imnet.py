@@ -163,6 +163,12 @@ class IMNetSettings:
                                  label="Points per Shape", advanced=True)
     void_weight: float = spec(0.5, "Loss weight of points away from the surface band (the band's "
                               "is 1)", min=0.0, max=1.0, label="Void Weight", advanced=True)
+    inside_weight: float = spec(1.0, "Loss weight factor of the points inside a shape (1: "
+                                "the document's loss). Tried for chairs, whose inside is "
+                                "about 1 % of the volume: 10 reached a lower volume IoU of "
+                                "unseen chairs in the same time than 1 (0.33 vs 0.41, "
+                                "bench/imnet_ablation.py)", min=0.01, max=1000.0,
+                                label="Inside Weight", advanced=True)
     lr: float = spec(1e-3, "Adam learning rate of the decoder (IM-NET: 5e-5)", min=1e-7,
                      max=1.0, label="Learning Rate", advanced=True)
     encoder_lr: float = spec(1e-4, "Adam learning rate of the encoder (IM-NET: 5e-5, as the "
@@ -616,7 +622,8 @@ class _Batcher:
         self.r = r
         self.coords = [torch.from_numpy(d.coords(r)) for d in data]
         self.inside = [torch.from_numpy(d.points[r][1].astype(np.float32)) for d in data]
-        self.weight = [torch.from_numpy(np.where(d.points[r][2], 1.0, s.void_weight)
+        self.weight = [torch.from_numpy((np.where(d.points[r][2], 1.0, s.void_weight)
+                                         * np.where(d.points[r][1], s.inside_weight, 1.0))
                                         .astype(np.float32)) for d in data]
         self.count = s.points_per_shape
         self.device = device
