@@ -270,3 +270,39 @@ def test_interpolate_and_train_work_with_imnet_spaces(bpy_clean, imnet_spaces, t
     model, space = spaces.load(tmp_path / "trained.safetensors")
     assert model.id == "imnet" and space.names == names and not space.can_generate
     assert st.prior.space == str(tmp_path / "trained.safetensors")
+
+
+# --- ONet and SAP spaces: trained in the panel, Prior from positions alone -------------------
+
+
+@pytest.mark.parametrize("model_id", ["onet", "sap"])
+def test_feed_forward_spaces_train_and_reconstruct_from_positions_in_blender(bpy_clean, tmp_path,
+                                                                             model_id):
+    bpy = bpy_clean
+    from blender_sdf_recon.blender import objects
+    from blender_sdf_recon.core import collection
+
+    torch.set_num_threads(1)
+    coll = collection.generate("sofa", 3, 2, tmp_path / "coll", test_fraction=0.34,
+                               resolution=40)
+    st = bpy.context.scene.sdf_recon
+    st.space_collection = str(tmp_path / "coll")
+    st.space_model, st.space_preset, st.space_epochs = model_id, "fast", 1
+    st.space_file = str(tmp_path / f"{model_id}.safetensors")
+    assert bpy.ops.sdf_recon.space_train() == {"FINISHED"}
+    assert st.prior.space == str(tmp_path / f"{model_id}.safetensors")
+
+    p, _ = collection.input_cloud(coll.mesh(coll.test[0]), 1000, 0.005, seed=1)
+    bare = objects.create_points_object("bare", p, None)  # no normals
+    bpy.context.view_layer.objects.active = bare
+    st.points_object = bare
+    st.method, st.resolution, st.prior.frame = "prior", 32, "space"
+    assert bpy.ops.sdf_recon.reconstruct() == {"FINISHED"}
+    result = bpy.context.active_object
+    assert result is not bare and result.name.startswith("bare_prior")
+    if model_id == "sap":  # no latent code per shape: a clear refusal, the scene unchanged
+        st.interp_from, st.interp_to = coll.train[0], coll.train[1]
+        before = set(bpy.data.objects)
+        with pytest.raises(RuntimeError, match="no latent code per shape"):
+            bpy.ops.sdf_recon.space_interpolate()
+        assert set(bpy.data.objects) == before
