@@ -52,8 +52,10 @@ def main() -> None:
         pngs = figure.compare_figures(report, coll, 3000, shapes=ns.shapes)
         print(*pngs, sep="\n")
     if ns.doc:
-        lines = [md, "Training (fast presets, the wall time of `space train` including its "
-                 "data; one model at a time on the machine above):", ""]
+        lines = [md, "Training (fast presets, one thread): the training loop's seconds as each "
+                 "space file records them, its data (samples, labelled points, target grids) "
+                 "cached before; other jobs shared the 2 cores while these trained, so they are "
+                 "upper bounds:", ""]
         for key, info in report.models.items():
             seconds = info.get("seconds")
             lines.append(f"- {key}: {seconds:.0f} s" if seconds is not None else f"- {key}")
