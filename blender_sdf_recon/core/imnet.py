@@ -77,6 +77,7 @@ from .settings import DEVICES, spec
 from .spacefile import (
     LatentCodes,
     check_fields,
+    check_size,
     defaults,
     header,
     make_preset,
@@ -208,10 +209,7 @@ class IMNetSettings:
             raise SDFReconError(f"setting 'stages' is {self.stages!r}; give resolutions from "
                                 "coarse to fine, each once.")
         self.epoch_list()
-        n = parameters(self)
-        if n > MAX_PARAMETERS:
-            raise ResourceError(f"the IM-AE has {n:,} weights, more than the {MAX_PARAMETERS:,} "
-                                "this add-on builds. Use fewer or narrower layers.")
+        check_size(parameters(self), MAX_PARAMETERS, "IM-AE", "Use fewer or narrower layers.")
         return self
 
 

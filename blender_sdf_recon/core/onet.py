@@ -83,13 +83,14 @@ from pathlib import Path
 import numpy as np
 
 from . import modelfile
-from .errors import ModelFileError, ResourceError, SDFReconError
+from .errors import ModelFileError, SDFReconError
 from .imnet import TRANSITION
 from .progress import CheckOnly, Progress, ensure
 from .settings import DEVICES, spec
 from .spacefile import (
     LatentCodes,
     check_fields,
+    check_size,
     defaults,
     header,
     make_preset,
@@ -167,10 +168,7 @@ class ONetSettings:
             raise SDFReconError(f"setting 'points_per_shape' is {self.points_per_shape}, more "
                                 f"than the {self.box_points} labelled points of a shape "
                                 "(box_points).")
-        n = parameters(self)
-        if n > MAX_PARAMETERS:
-            raise ResourceError(f"the ONet has {n:,} weights, more than the {MAX_PARAMETERS:,} "
-                                "this add-on builds. Use fewer or narrower layers.")
+        check_size(parameters(self), MAX_PARAMETERS, "ONet", "Use fewer or narrower layers.")
         return self
 
 

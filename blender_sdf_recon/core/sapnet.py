@@ -71,11 +71,12 @@ from pathlib import Path
 import numpy as np
 
 from . import modelfile
-from .errors import ModelFileError, ResourceError, SDFReconError
+from .errors import ModelFileError, SDFReconError
 from .progress import CheckOnly, ensure
 from .settings import DEVICES, spec
 from .spacefile import (
     check_fields,
+    check_size,
     defaults,
     header,
     make_preset,
@@ -171,11 +172,8 @@ class SapNetSettings:
             raise SDFReconError(f"setting 'encoder_grid' is {self.encoder_grid}; with "
                                 f"{self.unet_levels} U-Net levels it must be a multiple of "
                                 f"{step}.")
-        n = parameters(self)
-        if n > MAX_PARAMETERS:
-            raise ResourceError(f"the SAP network has {n:,} weights, more than the "
-                                f"{MAX_PARAMETERS:,} this add-on builds. Use fewer U-Net "
-                                "levels or channels.")
+        check_size(parameters(self), MAX_PARAMETERS, "SAP network",
+                   "Use fewer U-Net levels or channels.")
         return self
 
 

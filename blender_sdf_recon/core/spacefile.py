@@ -30,6 +30,13 @@ def check_fields(settings) -> None:
         check_value(f.name, getattr(settings, f.name), f.default, f.metadata)
 
 
+def check_size(count: int, most: int, network: str, advice: str) -> None:
+    """Refuse to build ``network`` when its ``count`` weights exceed ``most``."""
+    if count > most:
+        raise ResourceError(f"the {network} has {count:,} weights, more than the {most:,} "
+                            f"this add-on builds. {advice}")
+
+
 def defaults(settings_cls, not_preset=NOT_PRESET) -> dict:
     """The field defaults a preset holds (the ``fast`` presets are the defaults)."""
     return {f.name: f.default for f in fields(settings_cls) if f.name not in not_preset}
