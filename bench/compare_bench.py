@@ -15,9 +15,9 @@ writes the table, the figure link and the training times into docs/benchmarks.md
 from __future__ import annotations
 
 import argparse
-import shutil
 
 from common import ROOT, isolate_blender_profile, update_doc
+from PIL import Image
 
 from blender_sdf_recon.core import collection, compare
 
@@ -62,7 +62,10 @@ def main() -> None:
         if pngs:
             dest = ROOT / "docs" / "figures" / "compare_spaces.png"
             dest.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(pngs[0], dest)
+            # 256 colours: the grey shading and two materials lose nothing visible, and the
+            # committed figure stays under 1 MiB
+            with Image.open(pngs[0]) as im:
+                im.convert("RGB").quantize(256).save(dest, optimize=True)
             lines += ["", "![compare-spaces, four test sofas](figures/compare_spaces.png)"]
         update_doc("compare", "\n".join(lines))
 

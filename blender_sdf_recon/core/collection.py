@@ -51,7 +51,6 @@ import math
 import os
 import re
 import shutil
-import zipfile
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -59,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import npzcache
 from .errors import InputFileError, ResourceError, SDFReconError
 from .families import (
     DEFAULT_RESOLUTION,
@@ -1007,13 +1007,10 @@ def _compute_samples(mesh: Mesh, sign: str, count: int, seed: int, name: str, pr
 
 
 def _read_cache(path: Path, key: str, count: int):
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key:
-                return None
-            xyz, sdf = data["xyz"], data["sdf"]
-    except (OSError, ValueError, KeyError, EOFError, zlib.error, zipfile.BadZipFile):
-        return None  # missing or damaged: made again
+    data = npzcache.read(path, key)
+    if data is None or "xyz" not in data or "sdf" not in data:
+        return None
+    xyz, sdf = data["xyz"], data["sdf"]
     if xyz.shape != (count, 3) or sdf.shape != (count,) or xyz.dtype != np.float32 or \
             sdf.dtype != np.float32:
         return None
@@ -1021,15 +1018,7 @@ def _read_cache(path: Path, key: str, count: int):
 
 
 def _write_cache(path: Path, key: str, xyz: np.ndarray, sdf: np.ndarray) -> None:
-    path.parent.mkdir(exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), xyz=xyz, sdf=sdf)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    npzcache.write(path, key, compressed=False, xyz=xyz, sdf=sdf)
 
 
 def checked_sha256(collection: Collection, name: str) -> str:

@@ -61,16 +61,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-import zipfile
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import modelfile
+from . import modelfile, npzcache
 from .errors import ModelFileError, ResourceError, SDFReconError
 from .progress import CheckOnly, Progress, ensure
 from .settings import DEVICES, spec
@@ -534,40 +532,32 @@ def _voxel_key(sha: str, resolutions, seed: int, sign: str) -> str:
 
 
 def _read_voxels(path: Path, key: str, resolutions) -> ShapeVoxels | None:
+    data = npzcache.read(path, key)
+    if data is None:
+        return None
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key:
+        vol = np.unpackbits(data["volume"])[:ENCODER_RES ** 3].astype(bool)
+        points = {}
+        for r in resolutions:
+            idx = data[f"idx{r}"]
+            inside = data[f"inside{r}"].astype(bool)
+            near = data[f"band{r}"].astype(bool)
+            if idx.dtype != np.int32 or not (len(idx) == len(inside) == len(near)) or \
+                    (len(idx) and (idx.min() < 0 or idx.max() >= r ** 3)):
                 return None
-            vol = np.unpackbits(data["volume"])[:ENCODER_RES ** 3].astype(bool)
-            points = {}
-            for r in resolutions:
-                idx = data[f"idx{r}"]
-                inside = data[f"inside{r}"].astype(bool)
-                near = data[f"band{r}"].astype(bool)
-                if idx.dtype != np.int32 or not (len(idx) == len(inside) == len(near)) or \
-                        (len(idx) and (idx.min() < 0 or idx.max() >= r ** 3)):
-                    return None
-                points[r] = (idx, inside, near)
-    except (OSError, ValueError, KeyError, EOFError, zlib.error, zipfile.BadZipFile):
-        return None  # missing or damaged: made again
-    return ShapeVoxels(vol.reshape((ENCODER_RES,) * 3), points)
+            points[r] = (idx, inside, near)
+        return ShapeVoxels(vol.reshape((ENCODER_RES,) * 3), points)
+    except (KeyError, TypeError, ValueError):
+        return None  # damaged: made again
 
 
 def _write_voxels(path: Path, key: str, sv: ShapeVoxels) -> None:
-    path.parent.mkdir(exist_ok=True)
-    arrays = {"key": np.array(key), "volume": np.packbits(sv.volume.reshape(-1))}
+    arrays = {"volume": np.packbits(sv.volume.reshape(-1))}
     for r, (idx, inside, near) in sv.points.items():
         arrays[f"idx{r}"] = idx
         arrays[f"inside{r}"] = inside.astype(np.uint8)
         arrays[f"band{r}"] = near.astype(np.uint8)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    npzcache.write(path, key, **arrays)
 
 
 def voxel_samples(collection, names, resolutions=(16, 32, 64), seed: int = 0,

@@ -73,16 +73,14 @@ Model files
 from __future__ import annotations
 
 import json
-import os
 import time
-import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import modelfile
+from . import modelfile, npzcache
 from .errors import ModelFileError, SDFReconError
 from .imnet import TRANSITION
 from .progress import CheckOnly, Progress, ensure
@@ -402,33 +400,20 @@ def _sample_key(sha: str, count: int, seed: int, sign: str) -> str:
 
 
 def _read_samples(path: Path, key: str, count: int):
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key:
-                return None
-            points, packed = data["points"], data["inside"]
-            if points.dtype != np.float16 or points.shape != (count, 3) or \
-                    packed.dtype != np.uint8 or packed.shape != ((count + 7) // 8,):
-                return None
-            inside = np.unpackbits(packed)[:count].astype(bool)
-    except (OSError, ValueError, KeyError, EOFError, zlib.error, zipfile.BadZipFile):
-        return None  # missing or damaged (a truncated file is a bad zip): made again
+    data = npzcache.read(path, key)
+    if data is None or "points" not in data or "inside" not in data:
+        return None
+    points, packed = data["points"], data["inside"]
+    if points.dtype != np.float16 or points.shape != (count, 3) or \
+            packed.dtype != np.uint8 or packed.shape != ((count + 7) // 8,):
+        return None
     if not np.isfinite(points).all() or np.abs(points).max() > BOX + 1e-2:
         return None
-    return points, inside
+    return points, np.unpackbits(packed)[:count].astype(bool)
 
 
 def _write_samples(path: Path, key: str, points: np.ndarray, inside: np.ndarray) -> None:
-    path.parent.mkdir(exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, key=np.array(key), points=points,
-                                inside=np.packbits(inside))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    npzcache.write(path, key, points=points, inside=np.packbits(inside))
 
 
 def occupancy_samples(collection, names, count: int = 100_000, seed: int = 0,

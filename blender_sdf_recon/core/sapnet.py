@@ -62,7 +62,6 @@ Model files
 from __future__ import annotations
 
 import json
-import os
 import time
 import zlib
 from dataclasses import dataclass
@@ -70,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import modelfile
+from . import modelfile, npzcache
 from .errors import ModelFileError, SDFReconError
 from .progress import CheckOnly, ensure
 from .settings import DEVICES, spec
@@ -470,28 +469,16 @@ def _target_key(sha: str, s: SapNetSettings) -> str:
 
 
 def _read_target(path: Path, key: str, shape) -> np.ndarray | None:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key:
-                return None
-            chi = data["chi"]
-    except (OSError, ValueError, KeyError, EOFError, zlib.error):
-        return None  # missing or damaged: made again
-    if chi.dtype != np.float16 or chi.shape != tuple(shape) or not np.isfinite(chi).all():
+    data = npzcache.read(path, key)
+    chi = None if data is None else data.get("chi")
+    if chi is None or chi.dtype != np.float16 or chi.shape != tuple(shape) or \
+            not np.isfinite(chi).all():
         return None
     return chi
 
 
 def _write_target(path: Path, key: str, chi: np.ndarray) -> None:
-    path.parent.mkdir(exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, key=np.array(key), chi=chi)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    npzcache.write(path, key, chi=chi)
 
 
 def target_grids(collection, names, s: SapNetSettings, progress=None) -> dict[str, np.ndarray]:
