@@ -676,7 +676,7 @@ class Space:
         predicted points are placed for the loss on the smoothed training grid, and meshing
         them without smoothing halved the Chamfer-L2 of the bench sofas (0.61 -> 0.31 x 1e-3
         at noise 0.005 and 0.97 -> 0.68 at 0.025 on 8 unseen sofas; 0.40 -> 0.20 on 8
-        training sofas)."""
+        training sofas; bench/space_checks.py)."""
         from .methods.sap import indicator_field
         from .spaces import unit_grid
 
