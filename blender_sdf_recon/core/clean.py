@@ -54,6 +54,10 @@ class Cleaned:
     normals: np.ndarray | None
     origin: np.ndarray
     report: dict = field(default_factory=dict)
+    #: (N,) each point's mean distance to its K nearest others, when the cleaned points are
+    #: the ones that query was made on (nothing dropped after it); None otherwise. Poisson's
+    #: area weights are exactly this (K is theirs), so a 1 M-point job skips a second query.
+    mean_neighbour_distance: np.ndarray | None = None
 
     def world(self, local: np.ndarray) -> np.ndarray:
         return np.asarray(local, dtype=np.float64) + self.origin
@@ -199,6 +203,7 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         else:
             local = local[keep]
             normals = None if normals is None else normals[keep]
+            d = None
             report.update(outliers=int(sor.sum()), detached=int(detached.sum()))
             if kept > 0 and full > DOMINATED * kept:
                 report["box_shrunk_by"] = full / kept
@@ -207,7 +212,10 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
     lo, hi = local.min(axis=0), local.max(axis=0)
     centre = 0.5 * (lo + hi)
     report.update(points=len(local), typical_spacing=typical)
-    return Cleaned(local - centre, normals, base + centre, report)
+    mean_d = None
+    if d is not None and len(d) == len(local) and d.shape[1] == K and np.isfinite(d).all():
+        mean_d = d.mean(axis=1)
+    return Cleaned(local - centre, normals, base + centre, report, mean_d)
 
 
 def _diagonal(points: np.ndarray) -> float:

@@ -338,6 +338,9 @@ def extract_surface(field, grid: Grid, adaptive: bool = True, progress: Progress
                     **kwargs) -> tuple[Mesh, ExtractionStats]:
     """Dispatch to :func:`extract_adaptive` or :func:`extract_dense`; a field that already
     holds its values on this grid's lattice (``field.lattice_values(grid)``) skips evaluation."""
+    own = getattr(field, "extract", None)
+    if own is not None:  # a field that meshes itself (the sparse Poisson solve's blocks)
+        return own(grid, progress)
     lattice = getattr(field, "lattice_values", None)
     volume = lattice(grid) if lattice is not None else None
     if volume is not None:

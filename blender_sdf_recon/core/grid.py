@@ -75,7 +75,72 @@ def make_grid(points: np.ndarray, resolution: int, padding: float,
     return Grid(tuple(float(v) for v in origin), float(spacing), tuple(c + 1 for c in cells))
 
 
-def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent") -> int:
+#: the automatic resolution: voxels per typical point spacing (1 M points on the bunny, spacing
+#: 1/718 of the padded box: 1024 cells, Open3D's depth 10)
+AUTO_VOXELS_PER_SPACING = 1.4
+#: grid cells are rounded up to a multiple of this by the automatic choice
+AUTO_MULTIPLE = 32
+#: a closed surface's area over its box's longest side squared (the bunny 2.36, a sphere
+#: 3.14, a flat scan 1): the typical spacing before cleaning has measured it is
+#: 1.1 sqrt(area / points)
+AREA_PER_SIDE2 = 2.4
+
+
+def auto_resolution(bounds: np.ndarray, n_points: int, settings, spacing: float | None = None
+                    ) -> int:
+    """The resolution ``settings.resolution == 0`` stands for: ``AUTO_VOXELS_PER_SPACING``
+    cells per typical point ``spacing`` along the padded box's longest side (``spacing``
+    guessed from the point count when not measured yet), within the method's
+    ``auto_resolution`` range, then lowered until the whole job's estimate fits the memory
+    limit and the free memory."""
+    import copy
+
+    from . import methods
+
+    bounds = np.asarray(bounds, dtype=np.float64)
+    longest = float((bounds.max(axis=0) - bounds.min(axis=0)).max())
+    n = max(1, int(n_points))
+    if not longest > 0:
+        return methods.get(settings.method).auto_resolution[0]
+    if spacing is None or not spacing > 0:
+        spacing = 1.1 * math.sqrt(AREA_PER_SIDE2 * longest**2 / n)
+    lo, hi = methods.get(settings.method).auto_resolution
+    side = longest * (1 + 2 * float(settings.padding))
+    res = math.ceil(AUTO_VOXELS_PER_SPACING * side / spacing / AUTO_MULTIPLE) * AUTO_MULTIPLE
+    res = int(min(hi, max(lo, res)))
+    trial = copy.copy(settings)
+    limit = settings.max_memory_gb * 1024**3
+    avail = available_memory()
+    while res > lo:
+        trial.resolution = res
+        need = job_total(estimate_job(n, make_grid(bounds, res, settings.padding), trial))
+        if need <= limit and (avail is None or need <= 0.9 * avail):
+            break
+        res = max(lo, int(res * 0.85) // AUTO_MULTIPLE * AUTO_MULTIPLE)
+    return res
+
+
+def resolved(settings, bounds: np.ndarray, n_points: int, spacing: float | None = None):
+    """``settings`` itself when its resolution is fixed, else a shallow copy with the
+    automatic resolution filled in (see :func:`auto_resolution`)."""
+    import copy
+
+    if settings.resolution:
+        return settings
+    out = copy.copy(settings)
+    out.resolution = auto_resolution(bounds, n_points, settings, spacing)
+    return out
+
+
+def mesh_bytes(grid: Grid) -> int:
+    """The extracted mesh: about two triangles per surface cell, a surface of ~6 n^(2/3)
+    cells."""
+    surface_cells = 6.0 * grid.num_points ** (2.0 / 3.0)
+    return int(surface_cells * 2 * (3 * 8 + 3 * 8))
+
+
+def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent", settings=None,
+                    points=None) -> int:
     """Bytes a reconstruction on ``grid`` needs at its peak (a conservative estimate).
 
     Dense: float32 field + validity + region labels + cube mask per lattice point. Adaptive: the
@@ -87,13 +152,14 @@ def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent") -> int:
     from . import methods
 
     n = grid.num_points
+    record = methods.REGISTRY.get(method)
+    if record is not None and record.grid_memory is not None:
+        return int(record.grid_memory(grid, adaptive, settings, points))
     per_point = 12 if adaptive else 14
-    own = methods.REGISTRY[method].grid_bytes if method in methods.REGISTRY else None
+    own = record.grid_bytes if record is not None else None
     if own is not None:
         per_point = own
-    surface_cells = 6.0 * n ** (2.0 / 3.0)
-    mesh_bytes = surface_cells * 2 * (3 * 8 + 3 * 8)
-    return int(n * per_point + mesh_bytes)
+    return int(n * per_point + mesh_bytes(grid))
 
 
 #: bytes per input point the stages of a job hold at their peak, measured on 1 M points
@@ -105,7 +171,7 @@ NORMALS_BYTES = 400
 TREE_BYTES = 100
 
 
-def estimate_job(n_points: int, grid: Grid, settings) -> dict[str, int]:
+def estimate_job(n_points: int, grid: Grid, settings, points=None) -> dict[str, int]:
     """Bytes each stage of a reconstruction of ``n_points`` on ``grid`` needs at its peak
     (a conservative estimate): {"points": ..., "cleaning": ..., ...}; the job needs the
     points plus its largest other stage (:func:`job_total`). The method's own stages come from
@@ -124,7 +190,7 @@ def estimate_job(n_points: int, grid: Grid, settings) -> dict[str, int]:
             if n <= HERMITE_MAX_POINTS:
                 stages["normals"] += 2 * 8 * (4 * n + 4) ** 2
     method = methods.get(settings.method)
-    grid_bytes = estimate_memory(grid, settings.adaptive, method.id)
+    grid_bytes = estimate_memory(grid, settings.adaptive, method.id, settings, points)
     if method.memory is not None:
         stages.update(method.memory(n, grid_bytes, settings))
     else:
@@ -137,11 +203,11 @@ def job_total(stages: dict[str, int]) -> int:
     return stages.get("points", 0) + (max(others) if others else 0)
 
 
-def check_job(n_points: int, grid: Grid, settings) -> int:
+def check_job(n_points: int, grid: Grid, settings, points=None) -> int:
     """Raise :class:`ResourceError` when the whole job (points, cleaning, normals, samples,
     grid: :func:`estimate_job`) would not fit the memory limit or the free memory; return
     the estimate in bytes."""
-    stages = estimate_job(n_points, grid, settings)
+    stages = estimate_job(n_points, grid, settings, points)
     need = job_total(stages)
     limit = settings.max_memory_gb * 1024**3
     avail = available_memory()

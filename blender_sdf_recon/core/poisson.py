@@ -21,11 +21,16 @@ from .progress import ensure
 from .tangent import mean_spacing
 
 
-def point_areas(points: np.ndarray, k: int = 8, progress=None) -> np.ndarray:
+def point_areas(points: np.ndarray, k: int = 8, progress=None, mean_distance=None
+                ) -> np.ndarray:
     """Surface area each point stands for: pi r^2 with r the mean distance to its k nearest
-    neighbours (so dense patches do not outweigh sparse ones)."""
-    d, _ = neighbors.knn(points, k, progress)
-    r = d.mean(axis=1)
+    neighbours (so dense patches do not outweigh sparse ones); ``mean_distance``: that r,
+    already known (cleaning's query, :attr:`.clean.Cleaned.mean_neighbour_distance`)."""
+    if mean_distance is not None and len(mean_distance) == len(points):
+        r = np.asarray(mean_distance, dtype=np.float64)
+    else:
+        d, _ = neighbors.knn(points, k, progress)
+        r = d.mean(axis=1)
     r = np.maximum(r, 1e-12 + 1e-6 * r.max())
     return np.pi * r**2
 
@@ -141,12 +146,12 @@ class PoissonField:
         return ((values - self.iso) / self.scale).astype(np.float32), None
 
 
-def prepare_field(points, normals, grid: Grid, settings, progress=None):
+def prepare_field(points, normals, grid: Grid, settings, progress=None, mean_distance=None):
     """Solve on ``grid``; return (field, info) for :func:`core.reconstruct`."""
     progress = ensure(progress)
     ps = settings.poisson
     shape = fft_shape(grid, pad=4)
-    areas = point_areas(points, progress=progress)
+    areas = point_areas(points, progress=progress, mean_distance=mean_distance)
     progress.update("solving", 0.1, detail="splatting normals")
     v = splat(points, normals * areas[:, None], grid, shape)
     progress.update("solving", 0.3, detail="spectral solve")
@@ -168,8 +173,8 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None):
     del gx, gy, gz
     scale = float(np.mean(gmag)) if np.mean(gmag) > 0 else 1.0
     progress.update("solving", 1.0)
-    info = {"poisson": {"iso": iso, "fft_shape": list(shape), "sigma_voxels": ps.sigma,
-                        "device": device}}
+    info = {"poisson": {"iso": iso, "solver": "dense", "fft_shape": list(shape),
+                        "sigma_voxels": ps.sigma, "device": device}}
     return PoissonField(chi, grid, iso, scale), info
 
 

@@ -77,7 +77,9 @@ def _provisional_grid(points: np.ndarray, settings) -> gridmod.Grid:
     lo, hi = np.quantile(sample, [0.01, 0.99], axis=0)
     if not float(np.max(hi - lo)) > 0:
         lo, hi = sample.min(axis=0), sample.max(axis=0) + 1.0
-    return gridmod.make_grid(np.stack([lo, hi]), settings.resolution, settings.padding)
+    box = np.stack([lo, hi])
+    settings = gridmod.resolved(settings, box, len(points))
+    return gridmod.make_grid(box, settings.resolution, settings.padding)
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None,
@@ -111,7 +113,9 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     need_normals = settings.normals == "given" and method.needs_normals
     cloud = validate_cloud(points, normals, require_normals=need_normals)
     # the whole job's memory is estimated before any of it runs (and again on the real grid)
-    gridmod.check_job(len(cloud.points), _provisional_grid(cloud.points, settings), settings)
+    provisional = _provisional_grid(cloud.points, settings)
+    gridmod.check_job(len(cloud.points), provisional, gridmod.resolved(
+        settings, np.stack(provisional.bounds()), len(cloud.points)))
     progress.update("cleaning", 0.0)
     cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
     stats["cleaning"] = cleaned.report
@@ -135,14 +139,19 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         stats["normals"] = report
     timings["normals"] = time.perf_counter() - t0
 
+    if not settings.resolution:  # automatic: from the cleaned cloud's measured spacing
+        settings.resolution = gridmod.auto_resolution(
+            points, len(points), settings, cleaned.report.get("typical_spacing"))
+        stats["resolution_auto"] = settings.resolution
     grid = (method.grid(points, settings, origin) if method.grid is not None
             else gridmod.make_grid(points, settings.resolution, settings.padding))
     stats["grid_shape"] = list(grid.shape)
     stats["voxel_size"] = grid.spacing
-    stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings)
+    stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings, points)
 
     prepared = method.prepare(methods.Job(points=points, normals=normals, grid=grid,
-                                          settings=settings, progress=progress, origin=origin))
+                                          settings=settings, progress=progress, origin=origin,
+                                          mean_neighbour_distance=cleaned.mean_neighbour_distance))
     field_fn, post = prepared.field, prepared.post
     stats.update(prepared.stats)
     timings.update(prepared.timings)

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
 from . import methods as _methods
+from .errors import SDFReconError
 from .methods.neural import (  # noqa: F401  (re-exported: the public names of before)
     NEURAL_PRESETS,
     PRESETS,
@@ -71,8 +72,10 @@ class _Common:
     """The settings every method shares."""
 
     method: str = spec("tangent", "Reconstruction method", choices=METHODS, label="Method")
-    resolution: int = spec(128, "Grid cells along the longest side of the padded bounding box",
-                           min=8, max=2048, label="Resolution")
+    resolution: int = spec(0, "Grid cells along the longest side of the padded bounding box; "
+                           "0 (the command line's 'auto'): chosen from the point spacing, the "
+                           "method and the memory limit (the panel shows the grid)", min=0,
+                           max=2048, label="Resolution", cli_type="resolution")
     padding: float = spec(0.1, "Empty margin added on every side, as a fraction of the longest "
                           "side of the points' bounding box", min=0.0, max=2.0, label="Padding")
     adaptive: bool = spec(True, "Coarse-to-fine extraction: evaluate the field finely only near "
@@ -173,6 +176,9 @@ def validate(settings: ReconstructionSettings) -> ReconstructionSettings:
         for f, meta in iter_fields(type(obj)):
             check_value(prefix + f.name, getattr(obj, f.name), f.default, meta)
     check(settings)
+    if 0 < settings.resolution < 8:
+        raise SDFReconError(f"setting 'resolution' is {settings.resolution}; give 0 (automatic) "
+                            "or 8 to 2048.")
     for name in _methods.groups():
         group = settings.group(name)
         check(group, name + ".")

@@ -47,10 +47,12 @@ SCHEDULES = [
 
 def spec(default, help: str, *, label: str | None = None, min=None, max=None, choices=None,
          advanced: bool = False, cli: str | None = None, ui: bool = True, subtype: str = "NONE",
-         factory=None):
-    """A dataclass field with the metadata the UI and CLI generators read."""
+         factory=None, cli_type: str | None = None):
+    """A dataclass field with the metadata the UI and CLI generators read (``cli_type``: a
+    parser from :data:`CLI_TYPES` for the command line instead of the default's type)."""
     meta = {"help": help, "label": label, "min": min, "max": max, "choices": choices,
-            "advanced": advanced, "cli": cli, "ui": ui, "subtype": subtype}
+            "advanced": advanced, "cli": cli, "ui": ui, "subtype": subtype,
+            "cli_type": cli_type}
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -110,7 +112,26 @@ def add_argument(group, f, dest: str) -> None:
         kwargs["action"] = argparse.BooleanOptionalAction
     elif meta.get("choices"):
         kwargs["choices"] = [c[0] for c in meta["choices"]]
+    elif meta.get("cli_type"):
+        kwargs["type"] = CLI_TYPES[meta["cli_type"]]
+        kwargs["metavar"] = f.name.upper()
     else:
         kwargs["type"] = type(f.default)
         kwargs["metavar"] = f.name.upper()
     group.add_argument(option(f.name, meta), **kwargs)
+
+
+def _resolution(text: str) -> int:
+    """'auto' -> 0 (the automatic resolution), else a whole number."""
+    import argparse
+
+    if text.strip().lower() == "auto":
+        return 0
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or a whole number") from None
+
+
+#: command-line parsers a field can name with ``spec(cli_type=...)``
+CLI_TYPES = {"resolution": _resolution}

@@ -59,16 +59,21 @@ def grid_estimate(obj, st) -> str:
     corners = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)
     settings = properties.settings_from_props(st)
     method = methods.REGISTRY.get(st.method)
+    n = len(obj.data.vertices)
     try:
+        settings = gridmod.resolved(settings, corners, n)
         if method is not None and method.grid is not None:
             g = method.grid(corners, settings, np.zeros(3))
         else:
-            g = gridmod.make_grid(corners, st.resolution, st.padding)
+            g = gridmod.make_grid(corners, settings.resolution, st.padding)
     except SDFReconError:
         return ""
     cells = "×".join(str(c) for c in g.cells)
-    stages = gridmod.estimate_job(len(obj.data.vertices), g, settings)
-    return f"Grid {cells}, about {gridmod.format_bytes(gridmod.job_total(stages))}"
+    stages = gridmod.estimate_job(n, g, settings)
+    mem = gridmod.format_bytes(gridmod.job_total(stages))
+    if not st.resolution:  # the automatic choice (short: the sidebar is narrow)
+        return f"Auto grid {cells}, ~{mem}"
+    return f"Grid {cells}, about {mem}"
 
 
 def job_lines(state) -> tuple[str, list[str]]:

@@ -45,6 +45,8 @@ class Job:
     settings: Any  #: the whole ReconstructionSettings (``settings.<id>`` is the method's own)
     progress: Any
     origin: Any  #: (3,) float64 local origin
+    #: (N,) mean distance of each point to its 8 nearest others, from cleaning, or None
+    mean_neighbour_distance: Any = None
 
 
 @dataclass
@@ -75,6 +77,13 @@ class Method:
     #: bytes per grid lattice point the method's field needs at its peak; None: the
     #: extraction's own (12 adaptive, 14 dense)
     grid_bytes: int | None = None
+    #: the range the automatic resolution (``resolution`` 0) is chosen in: the method's cost
+    #: per lattice point decides the top (a network evaluates every one it visits)
+    auto_resolution: tuple = (128, 256)
+    #: (grid, adaptive, settings, points) -> peak bytes of the field and the extraction on the
+    #: grid, for a method whose cost is not a fixed number of bytes a lattice point (Poisson's
+    #: sparse solver); settings and points may be None (the panel's estimate has no points)
+    grid_memory: Callable | None = None
     #: (n_points, grid_bytes, settings) -> {stage: bytes} for the method's own stages (the grid
     #: included); None: the grid plus a k-d tree over the points
     memory: Callable | None = None

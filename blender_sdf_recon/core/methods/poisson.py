@@ -19,19 +19,71 @@ class PoissonSettings:
                       "point (Poisson closes holes with invented surface)", label="Trim")
     trim_distance: float = spec(3.0, "Trim distance, in mean point spacings", min=0.1,
                                 max=1000.0, label="Trim Distance")
+    solver: str = spec("auto", "How the indicator is solved: 'dense' holds the whole grid "
+                       "(about 96 bytes a lattice point), 'sparse' a coarse grid plus blocks "
+                       "along the surface (memory grows with the surface, not the volume); "
+                       "'auto' is dense up to 128 cells a side and sparse above",
+                       choices=(("auto", "Auto", "Dense up to 128 cells a side, sparse above"),
+                                ("dense", "Dense", "The whole grid in one spectral solve"),
+                                ("sparse", "Sparse", "A coarse solve plus blocks along the "
+                                 "surface")),
+                       label="Solver", advanced=True, cli="--poisson-solver")
     device: str = spec("cpu", "Where the spectral solve runs: numpy/scipy on the CPU, torch.fft "
                        "on CUDA", choices=DEVICES, ui=False, cli="--poisson-device",
                        label="Device")
 
 
 
+#: the automatic resolution's floor for Poisson (bench/sweep_bench.py: sparse clouds)
+AUTO_MIN = 256
+
+
+def use_sparse(grid, settings) -> bool:
+    """Whether the sparse solver runs: chosen, or 'auto' on a grid above
+    ``sparse_poisson.DENSE_CELLS`` cells a side (on the CPU; torch's dense solve is kept
+    for CUDA)."""
+    from .. import sparse_poisson
+
+    ps = settings.poisson
+    if ps.solver == "sparse":
+        return True
+    if ps.solver == "dense" or ps.device not in ("cpu",):
+        return False
+    return sparse_poisson.coarsening(grid) > 1
+
+
+def grid_memory(grid, adaptive, settings=None, points=None) -> int:
+    """Peak bytes of the solve and the extraction on ``grid``: the dense solve's 96 bytes a
+    lattice point, or the sparse one's coarse grid and band (the blocks counted from
+    ``points`` when given, else from a closed surface filling the box)."""
+    from .. import grid as gridmod
+    from .. import sparse_poisson
+
+    if settings is not None and use_sparse(grid, settings):
+        return sparse_poisson.estimate_bytes(grid, points)
+    n = grid.num_points
+    return int(n * 96 + gridmod.mesh_bytes(grid))
+
+
+def memory(n_points: int, grid_bytes: int, settings) -> dict:
+    from .. import sparse_poisson
+    from ..grid import TREE_BYTES
+
+    per_point = TREE_BYTES
+    if settings.poisson.solver != "dense":  # the sparse solve's own point arrays (an upper bound)
+        per_point += sparse_poisson.POINT_BYTES
+    return {"grid": grid_bytes + per_point * n_points}
+
+
 def prepare(job) -> Prepared:
-    from .. import poisson
+    from .. import poisson, sparse_poisson
 
     t0 = time.perf_counter()
     job.progress.update("solving", 0.0)
-    field_fn, info = poisson.prepare_field(job.points, job.normals, job.grid, job.settings,
-                                           job.progress)
+    solver = sparse_poisson if use_sparse(job.grid, job.settings) else poisson
+    field_fn, info = solver.prepare_field(job.points, job.normals, job.grid, job.settings,
+                                          job.progress,
+                                          mean_distance=job.mean_neighbour_distance)
     post = None
     if job.settings.poisson.trim:
         post = poisson.trimmer(job.points, job.settings.poisson.trim_distance, job.progress)
@@ -47,5 +99,5 @@ METHOD = Method(
             "meshing": 0.15},
     # the solve holds the whole lattice: the float64 splat (3 channels), its half spectrum, the
     # divergence, the indicator and its gradient
-    grid_bytes=96,
+    grid_bytes=96, grid_memory=grid_memory, memory=memory, auto_resolution=(AUTO_MIN, 2048),
 )

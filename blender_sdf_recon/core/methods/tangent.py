@@ -46,4 +46,6 @@ METHOD = Method(
     settings=TangentSettings, prepare=prepare,
     phases={"cleaning": 0.03, "normals": 0.05, "building field": 0.05, "evaluating grid": 0.77,
             "meshing": 0.1},
+    # adaptive extraction: evaluations grow with the surface, the lattice arrays with the volume
+    auto_resolution=(128, 1024),
 )

@@ -1,0 +1,247 @@
+"""The narrow-band Poisson solver (core/sparse_poisson.py) and the automatic resolution: the
+sparse field agrees with the dense solve where both fit, its mesh is closed, it is chosen by
+'auto' above 256 cells, the resolution follows the point spacing and the memory limit, and the
+memory estimate is close to the measured peak."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT, SHARED
+
+from blender_sdf_recon import core
+from blender_sdf_recon.core import extract, poisson, shapes
+from blender_sdf_recon.core import grid as gridmod
+from blender_sdf_recon.core import sparse_poisson as sp
+from blender_sdf_recon.core.errors import Cancelled, SDFReconError
+from blender_sdf_recon.core.progress import Progress
+
+
+def _bunny():
+    cloud = core.read_points(SHARED / "bunny-1000.pts")
+    return cloud.points - cloud.points.mean(axis=0), cloud.normals
+
+
+def _open_edges(mesh) -> int:
+    f = mesh.faces
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return int((counts != 2).sum())
+
+
+@pytest.fixture(scope="module")
+def both(request):
+    """Dense and sparse solves of bunny-1000 on one 192 grid, the sparse one coarsened 4x."""
+    p, n = _bunny()
+    g = gridmod.make_grid(p, 192, 0.1)
+    s = core.ReconstructionSettings(method="poisson", resolution=192)
+    dense, _ = poisson.prepare_field(p, n, g, s)
+    old = sp.COARSE_CELLS
+    sp.COARSE_CELLS = 48
+    try:
+        sparse, info = sp.prepare_field(p, n, g, s)
+    finally:
+        sp.COARSE_CELLS = old
+    return p, n, g, dense, sparse, info
+
+
+def test_the_sparse_field_agrees_with_the_dense_solve_near_the_surface(both):
+    p, n, g, dense, sparse, info = both
+    assert info["poisson"]["coarse_ratio"] == 4 and info["poisson"]["solver"] == "sparse"
+    values = dense.lattice_values(g)
+    B = sparse.block
+    diffs = []
+    for key, arr in sparse.blocks.items():
+        lo = np.asarray(key) * B
+        sl = tuple(slice(lo[a], min(lo[a] + B + 1, g.shape[a])) for a in range(3))
+        d = values[sl]
+        s = (arr[: d.shape[0], : d.shape[1], : d.shape[2]] - sparse.iso) / sparse.scale
+        near = np.abs(d) < 2 * g.spacing
+        diffs.append(np.abs(s - d)[near] / g.spacing)
+    diffs = np.concatenate(diffs)
+    assert len(diffs) > 10_000
+    # in voxels: the zero level moves by these amounts at most (measured 0.002 / 0.03)
+    assert diffs.mean() < 0.01 and diffs.max() < 0.1, (diffs.mean(), diffs.max())
+    # the callable form gives the same values (off-lattice too)
+    q = p[:200] + 0.3 * g.spacing
+    a, _ = sparse(q)
+    b, _ = dense(q)
+    assert np.abs(a - b).max() / g.spacing < 0.1
+
+
+def test_the_sparse_mesh_is_closed_and_matches_the_dense_one(both):
+    p, n, g, dense, sparse, _ = both
+    mesh, stats = sparse.extract(g)
+    ref, _ = extract.extract_surface(dense, g)
+    assert _open_edges(mesh) == 0
+    assert abs(mesh.area() / ref.area() - 1) < 1e-3
+    assert abs(mesh.signed_volume() / ref.signed_volume() - 1) < 1e-3
+    assert mesh.signed_volume() > 0  # outward faces
+
+
+def test_a_hole_in_the_points_is_closed_like_the_dense_solve_closes_it(monkeypatch):
+    """Blocks with no point nearby are solved where the coarse surface passes, so Poisson's
+    closing surface is meshed there too (here: a sphere with a cap cut away)."""
+    p, n = shapes.sample("sphere", 20_000, seed=0)
+    keep = p[:, 2] < 0.6
+    p, n = p[keep], n[keep]
+    monkeypatch.setattr(sp, "COARSE_CELLS", 48)
+    meshes = {}
+    r = None
+    for solver in ("sparse", "dense"):
+        s = core.ReconstructionSettings(method="poisson", resolution=192)
+        s.poisson.solver = solver
+        if solver == "dense":
+            # the closing surface is weakly determined: it depends on the periodic domain
+            # (how near the shape's periodic images are), so the dense solve gets the coarse
+            # level's domain, in fine cells
+            coarse = r.stats["poisson"]["coarse_fft_shape"]
+            ratio = r.stats["poisson"]["coarse_ratio"]
+            domain = tuple(c * ratio for c in coarse)
+            monkeypatch.setattr(poisson, "fft_shape", lambda grid, pad=0, d=domain: d)
+        r = core.reconstruct(p, n, s)
+        assert r.stats["poisson"]["solver"] == solver
+        meshes[solver] = r.mesh
+    sparse, dense = meshes["sparse"], meshes["dense"]
+    assert _open_edges(sparse) == 0
+    voxel = 2.4 / 192
+    top = sparse.vertices[:, 2].max()
+    assert top > 0.6 + voxel  # the hole is closed above the cut, not left open
+    assert abs(top - dense.vertices[:, 2].max()) < 0.1 * voxel
+    assert abs(sparse.area() / dense.area() - 1) < 1e-3
+
+
+def test_auto_picks_the_sparse_solver_above_128_cells_and_the_setting_overrides():
+    p, n = shapes.sample("torus", 3000, seed=0)
+    small = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson",
+                                                               resolution=128))
+    assert small.stats["poisson"]["solver"] == "dense"
+    big = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson", resolution=320))
+    assert big.stats["poisson"]["solver"] == "sparse"
+    forced = core.ReconstructionSettings(method="poisson", resolution=320)
+    forced.poisson.solver = "dense"
+    assert core.reconstruct(p, n, forced).stats["poisson"]["solver"] == "dense"
+    with pytest.raises(SDFReconError, match="solver"):
+        bad = core.ReconstructionSettings(method="poisson")
+        bad.poisson.solver = "octree"
+        core.validate(bad)
+
+
+@pytest.mark.parametrize("phase", ["coarse", "block"])
+def test_cancel_stops_the_sparse_solve_within_a_second(phase):
+    import threading
+
+    p, n = shapes.sample("torus", 200_000, seed=0)
+    g = gridmod.make_grid(p, 768, 0.1)
+    s = core.ReconstructionSettings(method="poisson", resolution=768)
+    progress = Progress()
+    out = {}
+
+    def run():
+        try:
+            sp.prepare_field(p, n, g, s, progress)
+        except Cancelled:
+            out["cancelled"] = time.perf_counter()
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    deadline = time.perf_counter() + 120
+    while phase not in progress.snapshot()[1].detail and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    t0 = time.perf_counter()
+    progress.cancel()
+    worker.join(30)
+    assert "cancelled" in out and out["cancelled"] - t0 < 1.0
+
+
+# --- the automatic resolution ----------------------------------------------------------------
+
+def test_auto_follows_the_point_spacing_and_the_method():
+    s = core.ReconstructionSettings(method="poisson")
+    assert s.resolution == 0  # the default
+    box = np.array([[0, 0, 0], [1.0, 1.0, 0.8]])
+    # the documented rule: 1.4 cells per typical spacing along the padded longest side
+    assert gridmod.auto_resolution(box, 1000, s, spacing=1.2 / 1024 * 1.4) == 1024
+    assert gridmod.auto_resolution(box, 1000, s, spacing=1.2 / 500 * 1.4) == 512
+    assert gridmod.auto_resolution(box, 500, s, spacing=0.05) == 256  # Poisson's floor
+    assert gridmod.auto_resolution(box, 10**9, s, spacing=1e-5,) <= 2048  # the ceiling
+    # from the count alone (before cleaning has measured the spacing): denser, finer
+    a, b = (gridmod.auto_resolution(box, k, s) for k in (100_000, 2_000_000))
+    assert 256 <= a < b
+    s.method = "tangent"
+    assert gridmod.auto_resolution(box, 500, s, spacing=0.05) == 128
+    s.method = "neural"
+    assert gridmod.auto_resolution(box, 1000, s, spacing=1e-4) == 256  # a network's ceiling
+
+
+def test_auto_stays_within_the_memory_limit():
+    box = np.array([[0, 0, 0], [1.0, 1.0, 1.0]])
+    s = core.ReconstructionSettings(method="tangent", max_memory_gb=0.5)
+    res = gridmod.auto_resolution(box, 100_000, s, spacing=1e-4)
+    assert 128 <= res < 1024
+    s.resolution = res
+    g = gridmod.make_grid(box, res, s.padding)
+    assert gridmod.job_total(gridmod.estimate_job(100_000, g, s)) <= 0.5 * 1024**3
+
+
+def test_a_reconstruction_reports_the_resolution_it_chose():
+    p, n = shapes.sample("sphere", 2000, seed=0)
+    r = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson"))
+    assert r.stats["resolution_auto"] == r.settings.resolution >= 128
+    assert max(r.stats["grid_shape"]) - 1 >= r.settings.resolution
+
+
+def test_the_command_line_takes_auto_and_refuses_tiny_grids(tmp_path):
+    from blender_sdf_recon import cli
+
+    src = tmp_path / "s.pts"
+    p, n = shapes.sample("sphere", 500, seed=0)
+    core.write_points(src, p, n)
+    ns = cli.build_parser().parse_args(["reconstruct", str(src), "--resolution", "auto",
+                                        "--out", str(tmp_path / "o.ply")])
+    assert cli.settings_from_args(ns).resolution == 0
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["reconstruct", str(src), "--resolution", "fine",
+                                       "--out", str(tmp_path / "o.ply")])
+    bad = core.ReconstructionSettings(resolution=4)
+    with pytest.raises(SDFReconError, match="0 .automatic. or 8 to 2048"):
+        core.validate(bad)
+
+
+# --- memory: the estimate within 25 % of the measured peak -----------------------------------
+
+PEAK = """
+import json, sys
+def hwm():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+from blender_sdf_recon import core
+from blender_sdf_recon.core import shapes
+n, res = int(sys.argv[1]), int(sys.argv[2])
+p, normals = shapes.sample("torus", n, seed=0)
+settings = core.ReconstructionSettings(method="poisson", resolution=res)
+before = hwm()
+result = core.reconstruct(p, normals, settings)
+after = hwm()
+print(json.dumps({"peak": after - before, "estimate": result.stats["memory_estimate_bytes"],
+                  "points_bytes": p.nbytes + normals.nbytes,
+                  "solver": result.stats["poisson"].get("solver")}))
+"""
+
+
+@pytest.mark.slow
+def test_the_sparse_estimate_is_within_a_quarter_of_the_measured_peak():
+    proc = subprocess.run([sys.executable, "-c", PEAK, "300000", "768"], capture_output=True,
+                          text=True, timeout=600, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads(proc.stdout.strip().splitlines()[-1])
+    measured = m["peak"] + m["points_bytes"]
+    print(m, measured)
+    assert m["solver"] == "sparse"
+    assert abs(m["estimate"] - measured) <= 0.25 * measured, (m, measured)
