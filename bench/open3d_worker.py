@@ -4,14 +4,20 @@ Not part of the add-on and not imported by it: ``bench/setup_open3d.sh`` builds
 ``.venv-open3d`` and ``common.open3d_poisson`` runs this file there in a subprocess, so the
 project's own environment never needs Open3D.
 
-    .venv-open3d/bin/python bench/open3d_worker.py IN.npz OUT.npz
+    .venv-open3d/bin/python bench/open3d_worker.py IN.npz OUT.npz [--depth D] [--trim Q]
     .venv-open3d/bin/python bench/open3d_worker.py --check
 
-IN holds ``points`` (N, 3), optionally ``normals`` (N, 3), ``depth`` and ``k``. Without normals,
+IN holds ``points`` (N, 3), optionally ``normals`` (N, 3), ``depth``, ``k`` and
+``density_quantile``; ``--depth`` and ``--trim`` override the file's (so one IN serves several
+depths, each run in its own process for bench/dense_bench.py's peak memory). Without normals,
 they are estimated the classic Open3D way: PCA over the k nearest neighbours, then
 ``orient_normals_consistent_tangent_plane(k)`` (Hoppe's spanning tree), flipped as a whole so
 they enclose a positive volume. OUT holds ``vertices``, ``triangles``, ``normals`` (the ones
-used) and ``seconds`` (the Poisson solve alone) and ``estimate_seconds``.
+used) and ``seconds`` (the Poisson solve alone) and ``estimate_seconds``, and ``trimmed`` (the
+vertices removed). A density quantile above 0 removes the vertices whose Open3D density (how
+many input points support them) is below that quantile, the usual way of cutting
+away the surface Poisson invents far from the points; 0 (the default, what the other benches
+score) keeps Open3D's mesh whole.
 """
 
 import ctypes
@@ -38,11 +44,14 @@ def _load_open3d():
     return open3d
 
 
-def main(src: str, dst: str) -> None:
+def main(src: str, dst: str, depth: int | None = None, trim: float | None = None) -> None:
     o3d = _load_open3d()
     data = np.load(src)
     points = data["points"].astype(np.float64)
-    depth = int(data["depth"]) if "depth" in data else 8
+    if depth is None:
+        depth = int(data["depth"]) if "depth" in data else 8
+    if trim is None:
+        trim = float(data["density_quantile"]) if "density_quantile" in data else 0.0
     k = int(data["k"]) if "k" in data else 8
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     est_sec = 0.0
@@ -57,15 +66,29 @@ def main(src: str, dst: str) -> None:
             pcd.normals = o3d.utility.Vector3dVector(-normals)
         est_sec = time.perf_counter() - t0
     t0 = time.perf_counter()
-    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
     sec = time.perf_counter() - t0
+    trimmed = 0
+    if trim > 0:
+        densities = np.asarray(densities)
+        low = densities < np.quantile(densities, trim)
+        trimmed = int(low.sum())
+        mesh.remove_vertices_by_mask(low)
     np.savez(dst, vertices=np.asarray(mesh.vertices), triangles=np.asarray(mesh.triangles),
              normals=np.asarray(pcd.normals), seconds=sec, estimate_seconds=est_sec,
-             version=o3d.__version__)
+             version=o3d.__version__, trimmed=trimmed, depth=depth)
 
 
 if __name__ == "__main__":
     if sys.argv[1:] == ["--check"]:
         print("Open3D", _load_open3d().__version__, "imports")
     else:
-        main(sys.argv[1], sys.argv[2])
+        import argparse
+
+        parser = argparse.ArgumentParser()
+        parser.add_argument("src")
+        parser.add_argument("dst")
+        parser.add_argument("--depth", type=int)
+        parser.add_argument("--trim", type=float, help="density quantile to remove (0: none)")
+        ns = parser.parse_args()
+        main(ns.src, ns.dst, ns.depth, ns.trim)

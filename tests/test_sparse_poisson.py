@@ -115,10 +115,10 @@ def test_a_hole_in_the_points_is_closed_like_the_dense_solve_closes_it(monkeypat
     assert abs(sparse.area() / dense.area() - 1) < 1e-3
 
 
-def test_auto_picks_the_sparse_solver_above_128_cells_and_the_setting_overrides():
+def test_auto_picks_the_sparse_solver_above_192_cells_and_the_setting_overrides():
     p, n = shapes.sample("torus", 3000, seed=0)
     small = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson",
-                                                               resolution=128))
+                                                               resolution=192))
     assert small.stats["poisson"]["solver"] == "dense"
     big = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson", resolution=320))
     assert big.stats["poisson"]["solver"] == "sparse"
@@ -167,11 +167,11 @@ def test_auto_follows_the_point_spacing_and_the_method():
     # the documented rule: 1.4 cells per typical spacing along the padded longest side
     assert gridmod.auto_resolution(box, 1000, s, spacing=1.2 / 1024 * 1.4) == 1024
     assert gridmod.auto_resolution(box, 1000, s, spacing=1.2 / 500 * 1.4) == 512
-    assert gridmod.auto_resolution(box, 500, s, spacing=0.05) == 256  # Poisson's floor
+    assert gridmod.auto_resolution(box, 500, s, spacing=0.05) == 192  # Poisson's floor
     assert gridmod.auto_resolution(box, 10**9, s, spacing=1e-5,) <= 2048  # the ceiling
     # from the count alone (before cleaning has measured the spacing): denser, finer
     a, b = (gridmod.auto_resolution(box, k, s) for k in (100_000, 2_000_000))
-    assert 256 <= a < b
+    assert 192 <= a < b
     s.method = "tangent"
     assert gridmod.auto_resolution(box, 500, s, spacing=0.05) == 128
     s.method = "neural"

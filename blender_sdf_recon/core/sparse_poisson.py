@@ -40,8 +40,12 @@ BLOCK = 32
 COARSE_SIGMA = 1.0
 #: the margin around a block, in coarse Gaussian widths (tests check the error it leaves)
 MARGIN_SIGMAS = 2.0
-#: grids up to this many cells a side are solved densely (the dense solve is the faster one)
-DENSE_CELLS = 128
+#: grids up to this many cells a side are solved densely: the automatic resolution's floor
+#: for Poisson, where sparse clouds are; the dense solve there is the one bench/sweep_bench.py
+#: measured (at 256 cells the sparse solve scored 9 % worse than 128 on a 500-point rounded box,
+#: the dense one 8 % better: where points are far apart, the field between them depends on the
+#: periodic domain, which the two solvers size differently)
+DENSE_CELLS = 192
 #: the coarse grid's cells along its longest side stay at or under this: a finer coarse grid
 #: means a narrower margin per block (2 coarse widths) but a larger dense solve; at 1,024
 #: cells, 256 (ratio 4) solved 1 M points' blocks in 19 s, 128 (ratio 8) in 29 s

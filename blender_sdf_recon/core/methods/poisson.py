@@ -22,8 +22,8 @@ class PoissonSettings:
     solver: str = spec("auto", "How the indicator is solved: 'dense' holds the whole grid "
                        "(about 96 bytes a lattice point), 'sparse' a coarse grid plus blocks "
                        "along the surface (memory grows with the surface, not the volume); "
-                       "'auto' is dense up to 128 cells a side and sparse above",
-                       choices=(("auto", "Auto", "Dense up to 128 cells a side, sparse above"),
+                       "'auto' is dense up to 192 cells a side and sparse above",
+                       choices=(("auto", "Auto", "Dense up to 192 cells a side, sparse above"),
                                 ("dense", "Dense", "The whole grid in one spectral solve"),
                                 ("sparse", "Sparse", "A coarse solve plus blocks along the "
                                  "surface")),
@@ -35,7 +35,7 @@ class PoissonSettings:
 
 
 #: the automatic resolution's floor for Poisson (bench/sweep_bench.py: sparse clouds)
-AUTO_MIN = 256
+AUTO_MIN = 192
 
 
 def use_sparse(grid, settings) -> bool:
