@@ -98,3 +98,26 @@ def test_bunny_ground_truth_scores_itself_perfectly(shared_data):
     gt = core.read_mesh(shared_data("bunny_gt.ply"))
     m = M.evaluate(gt, gt, samples=20_000, emd_samples=0)
     assert m["chamfer_l1_rel"] < 1e-9 and m["fscore"] == 1.0
+
+
+def test_a_few_large_triangles_get_their_own_search_and_the_distance_stays_exact():
+    """One huge triangle used to widen every query's candidate ball to its radius (scoring
+    Open3D's 5.8 M-face mesh did not finish in 30 minutes); it is searched apart now."""
+    import numpy as np
+
+    from blender_sdf_recon.core import mesh as M
+
+    m = M.icosphere(4)
+    n = len(m.vertices)
+    big = M.Mesh(np.vstack([m.vertices, [[-3, -3, 2], [3, -3, 2], [0, 4, 2]]]),
+                 np.vstack([m.faces, [[n, n + 1, n + 2]]]))
+    dist = M.MeshDistance(big)
+    assert dist._parts is not None
+    q = np.random.default_rng(0).uniform(-2.5, 2.5, (400, 3))
+    d, closest, face = dist.query(q)
+    tri = big.triangles()
+    pp = np.repeat(q, len(tri), axis=0)
+    cp = M.closest_points_on_triangles(pp, *(np.tile(tri[:, i], (len(q), 1)) for i in range(3)))
+    ref = np.linalg.norm(cp - pp, axis=1).reshape(len(q), -1)
+    assert np.allclose(d, ref.min(axis=1), rtol=0, atol=1e-12)
+    assert np.allclose(ref[np.arange(len(q)), face], d, rtol=0, atol=1e-12)

@@ -585,3 +585,23 @@ def test_a_big_job_stops_within_a_second(method, phase):
         job.progress.cancel()
         job.join(30)
         jobs.forget(job)
+
+
+def test_the_neighbour_query_after_merging_is_the_fresh_one():
+    """Cleaning asks its K neighbours again after merging duplicates only for the points the
+    merge touched (a 1 M-point scan with 142 duplicates: 2 s instead of 7 s); the neighbour
+    sets and distances are those of a fresh query."""
+    from blender_sdf_recon.core import neighbors
+
+    rng = np.random.default_rng(0)
+    p, _ = shapes.sample("torus", 40_000, seed=3)
+    dup = rng.choice(len(p), 200, replace=False)
+    p = np.vstack([p, p[dup] + 1e-9 * rng.standard_normal((200, 3)), p[dup[:20]]])
+    d, idx = neighbors.knn(p, clean.K)
+    labels = []
+    q, _, merged = clean.merge_duplicates(p, None, 1e-6, d, idx, None, labels)
+    assert merged == 220
+    d2, i2 = clean.requery_after_merge(q, d, idx, labels[0])
+    d3, i3 = neighbors.knn(q, clean.K)
+    assert np.array_equal(d2, d3)
+    assert (np.sort(i2, axis=1) == np.sort(i3, axis=1)).all()

@@ -90,9 +90,11 @@ def _components(idx: np.ndarray, linked: np.ndarray) -> tuple[int, np.ndarray]:
     return connected_components(graph, directed=False)
 
 
-def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=None):
+def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=None,
+                     labels_out: list | None = None):
     """Merge points closer than ``eps``: (points, normals, how many were merged away). ``d``,
-    ``idx``: a neighbour query already made on ``points``."""
+    ``idx``: a neighbour query already made on ``points``; ``labels_out``: a list that gets
+    the new index of every input point (when any were merged)."""
     n = len(points)
     if d is None:
         d, idx = knn(points, K, progress)
@@ -108,6 +110,8 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
     rank[order] = np.arange(count)
     labels = rank[labels]
     first = first[order]
+    if labels_out is not None:
+        labels_out.append(labels)
     sizes = np.bincount(labels, minlength=count).astype(np.float64)
     merged = np.stack([np.bincount(labels, weights=points[:, a], minlength=count)
                        for a in range(3)], axis=1) / sizes[:, None]
@@ -121,6 +125,41 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
         length[cancel] = np.linalg.norm(total[cancel], axis=1)
         merged_normals = total / length[:, None]
     return merged, merged_normals, n - count
+
+
+def requery_after_merge(points, d, idx, labels, progress=None):
+    """The K-neighbour query on the merged ``points``, from the one made before merging (``d``,
+    ``idx``, and ``labels``: each old point's new index): rows whose point and neighbours are
+    all unmerged keep their lists (renumbered), unless a merged point now lies within their K-th
+    distance; only the others are asked again. The same neighbour sets as a fresh query (the
+    order of exactly equal distances aside), for a fraction of its cost when few points merged;
+    a fresh query when many did."""
+    from scipy.spatial import cKDTree
+
+    n_old, n_new = len(labels), len(points)
+    sizes = np.bincount(labels, minlength=n_new)
+    if (sizes > 1).sum() > 0.05 * n_new:
+        return knn(points, K, progress)
+    multi = sizes[labels] > 1
+    touched = multi | multi[np.minimum(idx, n_old - 1)].any(axis=1) | ~np.isfinite(d).all(axis=1)
+    first = np.full(n_new, n_old, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(n_old))
+    again = touched[first] | (sizes > 1)
+    merged_at = points[sizes > 1]
+    if len(merged_at):
+        near, _ = cKDTree(merged_at).query(points, k=1, workers=-1)
+        again |= near <= d[first, -1]
+    if progress is not None:
+        progress.check()
+    new_d = d[first]
+    new_idx = labels[np.minimum(idx[first], n_old - 1)]
+    rows = np.nonzero(again)[0]
+    if len(rows):
+        k = int(min(K, n_new - 1))
+        tree = cKDTree(points)
+        dd, ii = tree.query(points[rows], k=k + 1, workers=-1)
+        new_d[rows, :k], new_idx[rows, :k] = dd[:, 1:], ii[:, 1:]
+    return new_d, new_idx
 
 
 def outlier_mask(points, d, idx):
@@ -176,7 +215,8 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
     with np.errstate(invalid="ignore"):
         kth = float(np.median(d[:, -1][np.isfinite(d[:, -1])]))
     eps = max(MERGE_FRACTION * robust_diagonal(local), MERGE_SPACING * kth)
-    local, normals, merged = merge_duplicates(local, normals, eps, d, idx, progress)
+    labels = []
+    local, normals, merged = merge_duplicates(local, normals, eps, d, idx, progress, labels)
     report.update(duplicates=int(merged), merge_distance=eps)
     if len(local) <= K:  # (nearly) all one point: nothing to judge outliers by
         lo, hi = local.min(axis=0), local.max(axis=0)
@@ -184,7 +224,7 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         report.update(outliers=0, detached=0, points=len(local))
         return Cleaned(local - centre, normals, base + centre, report)
     if merged:
-        d, idx = knn(local, K, progress)
+        d, idx = requery_after_merge(local, d, idx, labels[0], progress)
     sor, detached, typical = outlier_mask(local, d, idx)
     drop = sor | detached
     if drop.any():

@@ -202,16 +202,32 @@ class MeshDistance:
     widened until that holds, so the result is exact.
     """
 
-    def __init__(self, mesh: Mesh, k: int = 8):
+    def __init__(self, mesh: Mesh, k: int = 8, _radii=None):
         from scipy.spatial import cKDTree
 
         if mesh.num_faces == 0:
             raise ValueError("mesh has no faces")
         self.mesh = mesh
         tri = mesh.triangles()
-        self._a, self._b, self._c = tri[:, 0], tri[:, 1], tri[:, 2]
         self._centroids = tri.mean(axis=1)
-        self._radii = np.linalg.norm(tri - self._centroids[:, None], axis=2).max(axis=1)
+        self._radii = (np.linalg.norm(tri - self._centroids[:, None], axis=2).max(axis=1)
+                       if _radii is None else _radii)
+        self._parts = None
+        if mesh.num_faces > 1000:
+            # a few large triangles (a mesh closing a hole, Open3D's far surface) would widen
+            # every query's candidate ball to their radius: they get a search of their own and
+            # the answer is the nearer of the two (still exact)
+            limit = 4.0 * float(np.quantile(self._radii, 0.999))
+            large = self._radii > limit
+            if large.any():
+                self._parts = []
+                for mask in (~large, large):
+                    faces = np.nonzero(mask)[0]
+                    part = MeshDistance(Mesh(mesh.vertices, mesh.faces[faces]), k,
+                                        self._radii[faces])
+                    self._parts.append((part, faces))
+                return
+        self._a, self._b, self._c = tri[:, 0], tri[:, 1], tri[:, 2]
         self._radius = float(self._radii.max())
         self._tree = cKDTree(self._centroids)
         self._k = min(k, mesh.num_faces)
@@ -220,6 +236,18 @@ class MeshDistance:
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(distance, closest point, index of the closest face) for each query point."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self._parts is not None:
+            best = None
+            for part, faces in self._parts:
+                d, c, f = part.query(points, chunk)
+                f = faces[f]
+                if best is None:
+                    best = [d, c, f]
+                else:
+                    nearer = d < best[0]
+                    best[0][nearer], best[1][nearer], best[2][nearer] = (d[nearer], c[nearer],
+                                                                         f[nearer])
+            return best[0], best[1], best[2]
         dist = np.empty(len(points))
         closest = np.empty_like(points)
         face = np.empty(len(points), dtype=np.int64)

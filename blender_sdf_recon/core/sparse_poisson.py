@@ -90,8 +90,8 @@ def _tent_transfer(w, spacing):
 
 
 def local_multiplier(n: int, spacing: float, ratio: int, sigma_voxels: float) -> np.ndarray:
-    """The local part's Fourier multiplier on an n^3 periodic box (rfft layout), as three
-    complex64 arrays (one per component of the splatted vector field)."""
+    """The local part's Fourier multiplier on an n^3 periodic box (rfft layout): a
+    (3, n, n, n // 2 + 1) complex64 array, one per component of the splatted vector field."""
     h, big = spacing, spacing * ratio
     ox = 2 * np.pi * np.fft.fftfreq(n, d=h)[:, None, None]
     oy = 2 * np.pi * np.fft.fftfreq(n, d=h)[None, :, None]
@@ -107,7 +107,8 @@ def local_multiplier(n: int, spacing: float, ratio: int, sigma_voxels: float) ->
     common = band / w2
     common[0, 0, 0] = 0.0
     # chi^ = -i (w . V^) / |w|^2 * band  ->  per component -i w_a band / |w|^2
-    return [(-1j * o * common).astype(np.complex64) for o in (ox, oy, oz)]
+    return np.stack([np.broadcast_to(-1j * o * common, common.shape) for o in (ox, oy, oz)]
+                    ).astype(np.complex64)
 
 
 def _bspline_weights(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -463,16 +464,15 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
                       c0[2] + 2: c0[2] + 2 + kc]
         if csub.shape != (kc, kc, kc):
             csub = np.pad(csub, [(0, kc - s) for s in csub.shape], mode="edge")
-        vol = np.tensordot(interp, csub, axes=(1, 0))
-        vol = np.tensordot(interp, vol, axes=(1, 1)).transpose(1, 0, 2)
-        vol = np.tensordot(vol, interp, axes=(2, 1))
+        # separable: x, then y (batched over x), then z (matmul: 14x tensordot's speed here)
+        vol = (interp @ csub.reshape(kc, kc * kc)).reshape(B + 1, kc, kc)
+        vol = np.matmul(interp, vol) @ interp.T
         if len(sel):
             field = _splat_box(u_all[sel] - start, vectors[sel], n)
             spec = fft.rfftn(field, axes=(1, 2, 3), workers=1)
             del field
-            acc = spec[0] * mult[0]
-            acc += spec[1] * mult[1]
-            acc += spec[2] * mult[2]
+            spec *= mult
+            acc = spec.sum(axis=0)
             del spec
             local = fft.irfftn(acc, s=(n, n, n), workers=1)
             vol += local[m: m + B + 1, m: m + B + 1, m: m + B + 1]
