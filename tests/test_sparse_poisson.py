@@ -245,3 +245,30 @@ def test_the_sparse_estimate_is_within_a_quarter_of_the_measured_peak():
     print(m, measured)
     assert m["solver"] == "sparse"
     assert abs(m["estimate"] - measured) <= 0.25 * measured, (m, measured)
+
+
+def test_cancel_stops_the_block_meshing_within_a_second():
+    import threading
+
+    p, n = shapes.sample("torus", 100_000, seed=0)
+    g = gridmod.make_grid(p, 768, 0.1)
+    s = core.ReconstructionSettings(method="poisson", resolution=768)
+    field, _ = sp.prepare_field(p, n, g, s)
+    progress = Progress()
+    out = {}
+
+    def run():
+        try:
+            field.extract(g, progress)
+        except Cancelled:
+            out["cancelled"] = time.perf_counter()
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    deadline = time.perf_counter() + 60
+    while "block" not in progress.snapshot()[1].detail and time.perf_counter() < deadline:
+        time.sleep(0.005)
+    t0 = time.perf_counter()
+    progress.cancel()
+    worker.join(30)
+    assert "cancelled" in out and out["cancelled"] - t0 < 1.0
