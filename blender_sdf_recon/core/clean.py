@@ -211,11 +211,14 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         report.update(outliers=0, detached=0, duplicates=0, points=n_input)
         return Cleaned(local - centre, normals, base + centre, report)
 
-    d, idx = knn(local, K, progress)
+    d, idx = knn(local, K, progress, phase="cleaning" if progress is not None else None,
+                 span=(0.0, 0.6))
     with np.errstate(invalid="ignore"):
         kth = float(np.median(d[:, -1][np.isfinite(d[:, -1])]))
     eps = max(MERGE_FRACTION * robust_diagonal(local), MERGE_SPACING * kth)
     labels = []
+    if progress is not None:
+        progress.update("cleaning", 0.6, detail="merging duplicates")
     local, normals, merged = merge_duplicates(local, normals, eps, d, idx, progress, labels)
     report.update(duplicates=int(merged), merge_distance=eps)
     if len(local) <= K:  # (nearly) all one point: nothing to judge outliers by
@@ -224,7 +227,11 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         report.update(outliers=0, detached=0, points=len(local))
         return Cleaned(local - centre, normals, base + centre, report)
     if merged:
+        if progress is not None:
+            progress.update("cleaning", 0.7, detail=f"neighbours after merging {merged:,}")
         d, idx = requery_after_merge(local, d, idx, labels[0], progress)
+    if progress is not None:
+        progress.update("cleaning", 0.8, detail="outliers")
     sor, detached, typical = outlier_mask(local, d, idx)
     drop = sor | detached
     if drop.any():

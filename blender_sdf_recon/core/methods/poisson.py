@@ -95,8 +95,10 @@ METHOD = Method(
     id="poisson", label="Poisson",
     description="Spectral Poisson surface reconstruction (Shape As Points)",
     settings=PoissonSettings, prepare=prepare,
-    phases={"cleaning": 0.03, "normals": 0.05, "solving": 0.35, "evaluating grid": 0.42,
-            "meshing": 0.15},
+    # the solve holds the field on the lattice, so there is no "evaluating grid" phase; shares
+    # as measured at 1 M points (cleaning 6 s, solve 14 s, meshing 3 s)
+    phases={"cleaning": 0.25, "normals": 0.05, "solving": 0.57, "evaluating grid": 0.0,
+            "meshing": 0.13},
     # the solve holds the whole lattice: the float64 splat (3 channels), its half spectrum, the
     # divergence, the indicator and its gradient
     grid_bytes=96, grid_memory=grid_memory, memory=memory, auto_resolution=(AUTO_MIN, 2048),
