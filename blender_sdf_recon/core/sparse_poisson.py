@@ -203,20 +203,10 @@ def coarse_solve(points, vectors, cgrid: Grid, sigma_voxels: float, pad: int | N
 
 
 def _trilinear(volume: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Trilinear samples of ``volume`` at fractional indices u (M, 3), all inside it."""
-    i0 = np.floor(u).astype(np.int64)
-    for a in range(3):
-        np.clip(i0[:, a], 0, volume.shape[a] - 2, out=i0[:, a])
-    t = u - i0
-    out = np.zeros(len(u))
-    for dx in (0, 1):
-        wx = t[:, 0] if dx else 1 - t[:, 0]
-        for dy in (0, 1):
-            wy = t[:, 1] if dy else 1 - t[:, 1]
-            for dz in (0, 1):
-                wz = t[:, 2] if dz else 1 - t[:, 2]
-                out += wx * wy * wz * volume[i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz]
-    return out
+    """Trilinear samples of ``volume`` at fractional indices u (M, 3), each at least one cell
+    inside it on the high side (a block's own points: 0 <= u < B)."""
+    idx, w = _splat_weights(u, volume.shape)
+    return (np.ravel(volume)[idx] * w).sum(axis=1)
 
 
 class SparsePoissonField:
