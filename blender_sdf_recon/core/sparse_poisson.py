@@ -311,9 +311,10 @@ class SparsePoissonField:
         return mesh, stats
 
 
-#: active blocks per (blocks along the longest side)^2 when no points are given: a closed
-#: surface filling the padded box (bunny and sphere at 512-2048 cells: 2.4-3.0)
-BLOCKS_PER_AREA = 3.2
+#: active blocks per (blocks along the longest side)^2 when no points are given (the panel's
+#: estimate): a closed surface filling the padded box; the bunny measured 3.05 at 1,024 cells
+#: (3,125 blocks) and 3.46 at 2,048 (14,183)
+BLOCKS_PER_AREA = 3.5
 
 
 def estimate_bytes(grid: Grid, points: np.ndarray | None = None, block: int = BLOCK) -> int:
