@@ -101,7 +101,18 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
     close = d <= eps
     if not close.any():
         return points, normals, 0
-    count, labels = _components(idx, close)
+    if close.sum() < n // 8:  # few duplicates: a graph of their edges only (same groups)
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        rows, cols = np.nonzero(close)
+        ends = idx[rows, cols]
+        ok = ends < n
+        graph = coo_matrix((np.ones(int(ok.sum()), dtype=np.int8), (rows[ok], ends[ok])),
+                           shape=(n, n)).tocsr()
+        count, labels = connected_components(graph, directed=False)
+    else:
+        count, labels = _components(idx, close)
     # number the groups by their first point, so the output keeps the input's order
     first = np.full(count, n, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n))

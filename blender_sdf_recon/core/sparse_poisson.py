@@ -175,25 +175,28 @@ def coarse_solve(points, vectors, cgrid: Grid, sigma_voxels: float, pad: int | N
     shape = poisson.fft_shape(cgrid, pad=COARSE_PAD if pad is None else pad)
     ox, oy, oz = (o.astype(np.float32) for o in poisson._omegas(shape, cgrid.spacing))
     size = int(np.prod(shape))
+    # the three components splatted together, chunk by chunk ((N, 8) indices and weights once)
+    comps = np.zeros((3, size), dtype=np.float32)
+    for s in range(0, len(points), SPLAT_CHUNK):
+        if progress is not None:
+            progress.check()
+        u = (points[s:s + SPLAT_CHUNK] - np.asarray(cgrid.origin)) / cgrid.spacing
+        idx, w = _splat_weights(u, shape)
+        idx = idx.ravel()
+        for a in range(3):
+            comps[a] += np.bincount(idx, weights=(w * vectors[s:s + SPLAT_CHUNK, a:a + 1])
+                                    .ravel(), minlength=size)
+        del idx, w
     acc = None
     for a, o in enumerate((ox, oy, oz)):
-        comp = np.zeros(size)
-        for s in range(0, len(points), SPLAT_CHUNK):  # (N, 8) indices and weights, in chunks
-            if progress is not None:
-                progress.check()
-            u = (points[s:s + SPLAT_CHUNK] - np.asarray(cgrid.origin)) / cgrid.spacing
-            idx, w = _splat_weights(u, shape)
-            comp += np.bincount(idx.ravel(), weights=(w * vectors[s:s + SPLAT_CHUNK, a:a + 1])
-                                .ravel(), minlength=size)
-            del idx, w
-        spec = fft.rfftn(comp.astype(np.float32).reshape(shape), workers=-1)
-        del comp
+        spec = fft.rfftn(comps[a].reshape(shape), workers=-1)
         spec *= o * np.complex64(-1j)
         if acc is None:
             acc = spec
         else:
             acc += spec
         del spec
+    del comps
     w2 = ox**2 + oy**2 + oz**2
     w2[0, 0, 0] = 1.0
     acc *= (np.exp(-0.5 * (sigma_voxels * cgrid.spacing) ** 2 * w2) / w2).astype(np.float32)
