@@ -34,13 +34,15 @@ import numpy as np
 from common import ROOT, Timer, isolate_blender_profile, table, update_doc
 
 # VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the (big) parent through fork+exec
-WORKER = """
-import json, sys, importlib, time
+HWM = """
 def hwm():
     for line in open("/proc/self/status"):
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
-sys.path.insert(0, sys.argv[1])
+"""
+WORKER = """
+import json, sys, importlib, time
+""" + HWM + """sys.path.insert(0, sys.argv[1])
 import numpy
 pointio = importlib.import_module(sys.argv[2])
 start = hwm()
@@ -98,11 +100,7 @@ def old_reader(rev: str, into: Path) -> Path:
 SIZING = """
 import json, sys, time
 import numpy as np
-def hwm():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) * 1024
-sys.path.insert(0, sys.argv[1])
+""" + HWM + """sys.path.insert(0, sys.argv[1])
 from blender_sdf_recon.core import pointio
 strategy, path, count = sys.argv[2], sys.argv[3], int(sys.argv[4])
 block = np.full((pointio.CHUNK_BYTES // 74, 3), 0.5)

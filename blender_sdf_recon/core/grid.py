@@ -146,7 +146,8 @@ def estimate_memory(grid: Grid, adaptive: bool, method: str = "tangent", setting
     Dense: float32 field + validity + region labels + cube mask per lattice point. Adaptive: the
     field, its rough first fill, an "evaluated" flag, the cube mask and a per-level visited
     flag. A method whose field holds the whole lattice says how many bytes per lattice point
-    it needs (``Method.grid_bytes``: Poisson's spectral solve, 96). Plus the mesh, about two
+    it needs (``Method.grid_bytes``: SAP's optimisation, 96), or a method computes its own
+    (``Method.grid_memory``: Poisson's dense or sparse solve). Plus the mesh, about two
     triangles per surface cell.
     """
     from . import methods

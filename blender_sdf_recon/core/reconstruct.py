@@ -70,16 +70,17 @@ def check_not_flat(points: np.ndarray) -> None:
                              "a volume. A closed surface needs points around a solid.")
 
 
-def _provisional_grid(points: np.ndarray, settings) -> gridmod.Grid:
+def _provisional_grid(points: np.ndarray, settings):
     """The grid a job will use as near as can be told before cleaning: the box of the points
-    between their 1st and 99th percentiles on every axis (stray points cannot inflate it)."""
+    between their 1st and 99th percentiles on every axis (stray points cannot inflate it);
+    returns (grid, settings with the resolution an automatic one would get on it)."""
     sample = points[:: max(1, len(points) // 100_000)]
     lo, hi = np.quantile(sample, [0.01, 0.99], axis=0)
     if not float(np.max(hi - lo)) > 0:
         lo, hi = sample.min(axis=0), sample.max(axis=0) + 1.0
     box = np.stack([lo, hi])
     settings = gridmod.resolved(settings, box, len(points))
-    return gridmod.make_grid(box, settings.resolution, settings.padding)
+    return gridmod.make_grid(box, settings.resolution, settings.padding), settings
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None,
@@ -113,9 +114,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     need_normals = settings.normals == "given" and method.needs_normals
     cloud = validate_cloud(points, normals, require_normals=need_normals)
     # the whole job's memory is estimated before any of it runs (and again on the real grid)
-    provisional = _provisional_grid(cloud.points, settings)
-    gridmod.check_job(len(cloud.points), provisional, gridmod.resolved(
-        settings, np.stack(provisional.bounds()), len(cloud.points)))
+    gridmod.check_job(len(cloud.points), *_provisional_grid(cloud.points, settings))
     progress.update("cleaning", 0.0)
     cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
     stats["cleaning"] = cleaned.report

@@ -48,7 +48,8 @@ MARGIN_SIGMAS = 2.0
 DENSE_CELLS = 192
 #: the coarse grid's cells along its longest side stay at or under this: a finer coarse grid
 #: means a narrower margin per block (2 coarse widths) but a larger dense solve; at 1,024
-#: cells, 256 (ratio 4) solved 1 M points' blocks in 19 s, 128 (ratio 8) in 29 s
+#: cells on 1 M points, 256 (ratio 4) spent 14 s in the blocks, 128 (ratio 8) 29 s (the CLI's
+#: --json `seconds_blocks`, one run each, before the blocks' matmul interpolation)
 COARSE_CELLS = 256
 #: coarse cells added to the coarse grid's periodic domain (the dense solve adds 4 fine
 #: cells): where Poisson closes a hole, the surface depends on how near the shape's periodic

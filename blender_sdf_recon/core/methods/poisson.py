@@ -52,17 +52,21 @@ def use_sparse(grid, settings) -> bool:
     return sparse_poisson.coarsening(grid) > 1
 
 
+#: bytes per lattice point the dense solve holds: the float64 splat (3 channels), its half
+#: spectrum, the divergence, the indicator and its gradient
+DENSE_BYTES = 96
+
+
 def grid_memory(grid, adaptive, settings=None, points=None) -> int:
-    """Peak bytes of the solve and the extraction on ``grid``: the dense solve's 96 bytes a
-    lattice point, or the sparse one's coarse grid and band (the blocks counted from
-    ``points`` when given, else from a closed surface filling the box)."""
+    """Peak bytes of the solve and the extraction on ``grid``: the dense solve's
+    :data:`DENSE_BYTES` a lattice point, or the sparse one's coarse grid and band (the blocks
+    counted from ``points`` when given, else from a closed surface filling the box)."""
     from .. import grid as gridmod
     from .. import sparse_poisson
 
     if settings is not None and use_sparse(grid, settings):
         return sparse_poisson.estimate_bytes(grid, points)
-    n = grid.num_points
-    return int(n * 96 + gridmod.mesh_bytes(grid))
+    return int(grid.num_points * DENSE_BYTES + gridmod.mesh_bytes(grid))
 
 
 def memory(n_points: int, grid_bytes: int, settings) -> dict:
@@ -99,7 +103,5 @@ METHOD = Method(
     # as measured at 1 M points (cleaning 6 s, solve 14 s, meshing 3 s)
     phases={"cleaning": 0.25, "normals": 0.05, "solving": 0.57, "evaluating grid": 0.0,
             "meshing": 0.13},
-    # the solve holds the whole lattice: the float64 splat (3 channels), its half spectrum, the
-    # divergence, the indicator and its gradient
-    grid_bytes=96, grid_memory=grid_memory, memory=memory, auto_resolution=(AUTO_MIN, 2048),
+    grid_memory=grid_memory, memory=memory, auto_resolution=(AUTO_MIN, 2048),
 )
