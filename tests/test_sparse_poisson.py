@@ -35,10 +35,12 @@ def _open_edges(mesh) -> int:
 
 @pytest.fixture(scope="module")
 def both(request):
-    """Dense and sparse solves of bunny-1000 on one 192 grid, the sparse one coarsened 4x."""
+    """Dense and sparse solves of bunny-1000 on one 192 grid, the sparse one coarsened 4x (the
+    solve alone: the sparse solver's fit to the points is tested below)."""
     p, n = _bunny()
     g = gridmod.make_grid(p, 192, 0.1)
     s = core.ReconstructionSettings(method="poisson", resolution=192)
+    s.poisson.fit = 0.0
     dense, _ = poisson.prepare_field(p, n, g, s)
     old = sp.COARSE_CELLS
     sp.COARSE_CELLS = 48
@@ -95,6 +97,7 @@ def test_a_hole_in_the_points_is_closed_like_the_dense_solve_closes_it(monkeypat
     for solver in ("sparse", "dense"):
         s = core.ReconstructionSettings(method="poisson", resolution=192)
         s.poisson.solver = solver
+        s.poisson.fit = 0.0  # the solves compared alone
         if solver == "dense":
             # the closing surface is weakly determined: it depends on the periodic domain
             # (how near the shape's periodic images are), so the dense solve gets the coarse
@@ -131,7 +134,7 @@ def test_auto_picks_the_sparse_solver_above_192_cells_and_the_setting_overrides(
         core.validate(bad)
 
 
-@pytest.mark.parametrize("phase", ["coarse", "block"])
+@pytest.mark.parametrize("phase", ["coarse", "block", "fitting"])
 def test_cancel_stops_the_sparse_solve_within_a_second(phase):
     import threading
 
@@ -272,3 +275,89 @@ def test_cancel_stops_the_block_meshing_within_a_second():
     progress.cancel()
     worker.join(30)
     assert "cancelled" in out and out["cancelled"] - t0 < 1.0
+
+
+def _two_spheres():
+    # the small one inside the large one's bounding box (cleaning keeps it: not detached)
+    return shapes.union(shapes.sphere((0.0, 0.0, 0.0), 0.5), shapes.sphere(SMALL, 0.08))
+
+
+SMALL = (0.4, 0.4, 0.25)
+
+
+@pytest.fixture(scope="module")
+def sphere_fits():
+    """A dense cloud on a large and a small sphere: the solve's Gaussian moves a surface by
+    an amount that grows with its curvature, so one iso level cannot serve both (it follows
+    the large one, which has most of the points); sparse solver at 256, fit off and on."""
+    p, n = shapes.sample(_two_spheres(), 50_000, seed=3, bound=1.0, resolution=256)
+    out = {}
+    for fit in (0.0, 0.75):
+        s = core.ReconstructionSettings(method="poisson", resolution=256)
+        s.poisson.solver = "sparse"
+        s.poisson.fit = fit
+        out[fit] = core.reconstruct(p, n, s)
+    return out
+
+
+def test_the_fit_pulls_the_surface_onto_a_dense_cloud(sphere_fits):
+    shape = _two_spheres()
+    err = {}
+    for fit, r in sphere_fits.items():
+        v = r.mesh.vertices
+        small = np.linalg.norm(v - np.asarray(SMALL), axis=1) < 0.15
+        assert small.sum() > 1000
+        err[fit] = float(np.abs(shape(v[small])).mean())
+    voxel = sphere_fits[0.0].stats["voxel_size"]
+    # the solve's bias, in voxels, and what the fit leaves of it (measured 0.044 -> 0.010)
+    assert err[0.0] / voxel > 0.02, err
+    assert err[0.75] < 0.5 * err[0.0], err
+    fitted = sphere_fits[0.75]
+    assert fitted.stats["poisson"]["fit_voxels"] == 0.75
+    assert fitted.stats["poisson"]["seconds_fit"] > 0
+    assert _open_edges(fitted.mesh) == 0  # the blocks still weld
+
+
+def test_the_fit_moves_the_surface_by_at_most_its_clamp(sphere_fits):
+    from blender_sdf_recon.core.mesh import MeshDistance
+
+    before, after = sphere_fits[0.0].mesh, sphere_fits[0.75].mesh
+    voxel = sphere_fits[0.0].stats["voxel_size"]
+    d, _, _ = MeshDistance(before).query(after.vertices)
+    # FIT_CLAMP voxels, plus marching cubes' own linear interpolation between lattice values
+    assert d.max() / voxel < sp.FIT_CLAMP + 0.05, d.max() / voxel
+
+
+def test_the_fit_leaves_the_surface_across_a_hole_alone(monkeypatch):
+    """Where Poisson closes a hole there are no points to fit: the field more than the fit's
+    reach from every point is the unfitted solve's, bit for bit."""
+    from scipy.spatial import cKDTree
+
+    p, n = shapes.sample("sphere", 40_000, seed=1)
+    keep = p[:, 2] < 0.6
+    p, n = p[keep], n[keep]
+    fields = {}
+    for fit in (0.0, 0.75):
+        s = core.ReconstructionSettings(method="poisson", resolution=256)
+        s.poisson.solver = "sparse"
+        s.poisson.fit = fit
+        g = gridmod.make_grid(p, 256, 0.1)
+        fields[fit], _ = sp.prepare_field(p, n, g, s)
+    plain, fitted = fields[0.0], fields[0.75]
+    tree = cKDTree(p)
+    B = plain.block
+    far = moved_far = near_moved = 0
+    for key, arr in plain.blocks.items():
+        lo = np.asarray(key) * B
+        idx = np.stack(np.meshgrid(*[np.arange(B + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        world = np.asarray(g.origin) + (lo + idx) * g.spacing
+        # the blur is separable, truncated per axis: its reach is a cube (Chebyshev distance)
+        dist, _ = tree.query(world, p=np.inf, distance_upper_bound=5 * g.spacing)
+        diff = (fitted.blocks[key] - arr).ravel() != 0
+        # the blur's reach (3 widths, whole voxels) and the splat's cell
+        beyond = dist > (np.ceil(3 * 0.75) + 1) * g.spacing
+        far += beyond.sum()
+        moved_far += (diff & beyond).sum()
+        near_moved += (diff & ~beyond).sum()
+    assert far > 1000 and near_moved > 1000
+    assert moved_far == 0

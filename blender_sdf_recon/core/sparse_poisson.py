@@ -16,9 +16,12 @@ The dense solver (:mod:`.poisson`) holds the whole lattice, about 96 bytes a lat
   within that box only.
 
 Only blocks within a few voxels of a point, or where the coarse surface passes (where Poisson
-closes a hole), are solved and kept; each block is meshed by marching cubes on its own lattice,
-whose last planes are taken from the neighbouring block so that shared vertices are computed
-from the same values, and the blocks' vertices are welded. tests/test_sparse_poisson.py checks
+closes a hole), are solved and kept. The Gaussian of the solve moves the surface off the points
+by an amount that follows the curvature; :func:`fit_blocks` then pulls it back onto dense
+points (``poisson.fit``: a local iso level from the points' own residuals). Each block is
+meshed by marching cubes on its own lattice, whose last planes are taken from the neighbouring
+block so that shared vertices are computed from the same values, and the blocks' vertices are
+welded. tests/test_sparse_poisson.py checks
 the field against the dense solve on grids where both fit.
 """
 
@@ -59,12 +62,26 @@ COARSE_PAD = 8
 #: points splatted at once onto the coarse grid (their (N, 8) indices and weights: 128 MB)
 SPLAT_CHUNK = 1 << 20
 #: bytes per point the sparse solve holds beside the job's own copy (local indices, block
-#: keys and order, weighted normals, areas; the areas' neighbour query is the k-d tree's stage)
-POINT_BYTES = 110
+#: keys and order, weighted normals, areas, the fit's values, gradients and residuals; the
+#: areas' neighbour query is the k-d tree's stage)
+POINT_BYTES = 134
 #: threads solving blocks at once (at most the CPU count)
 THREADS = 4
 #: a block is solved when a point lies within this many fine voxels of it
 POINT_REACH = 4
+#: the fit to the points (``poisson.fit``): the largest distance, in fine voxels, one point's
+#: residual may move the surface (the residuals of a dense cloud are the Gaussian's bias, a few
+#: hundredths of a voxel, 0.29 at the 99th percentile on 1 M bunny points; larger ones sit
+#: where Poisson closes a hole, and pulling the closing surface onto the hole's rim folds it)
+FIT_CLAMP = 0.2
+#: the 8-neighbour areas (pi r^2, r the mean distance to 8 neighbours) sum to about this many
+#: times the surface's area for a uniform random sample (E[r] = 1.97 / sqrt(pi density)):
+#: it sets the weight density a point of a densely sampled surface sees
+FIT_AREA_OVERLAP = 4.0
+#: the fit is faded out where the blurred weights fall below this share of their density on
+#: the surface (about 2 fit widths from the points; 3 widths out it is gone): it acts on the
+#: sampled surface and leaves the surface Poisson invents across holes alone
+FIT_FADE = 0.125
 
 
 def coarsening(grid: Grid, coarse_cells: int | None = None) -> int:
@@ -476,11 +493,20 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
         iso_part = grad_part = 0.0
         if len(own):
             ul = u_all[own] - bidx * B
-            iso_part = _trilinear(vol, ul).sum()
+            idx, w = _splat_weights(ul, vol.shape)  # one stencil for the value and gradient
+            values = (np.ravel(vol)[idx] * w).sum(axis=1)
             g = np.gradient(vol, h)
-            grad_part = np.sqrt(sum(_trilinear(gc, ul) ** 2 for gc in g)).sum()
+            grads = np.sqrt(sum(((np.ravel(gc)[idx] * w).sum(axis=1)) ** 2 for gc in g))
+            iso_part, grad_part = values.sum(), grads.sum()
+            if fit > 0:
+                point_values[own] = values
+                point_grads[own] = grads
         return vol, iso_part, grad_part, len(own), bool(len(sel))
 
+    fit = float(getattr(ps, "fit", 0.0))
+    if fit > 0:
+        point_values = np.zeros(len(points))
+        point_grads = np.zeros(len(points))
     blocks = {}
     iso_sum = 0.0
     grad_sum = 0.0
@@ -489,37 +515,33 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
     t_loop = time.perf_counter()
     # blocks in a few threads (the FFTs and the large numpy operations release the GIL); the
     # results are gathered in order, so the sums and the field do not depend on the threads
-    from concurrent.futures import ThreadPoolExecutor
-
     threads = max(1, min(THREADS, os.cpu_count() or 1))
-    window = 4 * threads
-    with ThreadPoolExecutor(threads) as pool:
-        pending = {}
-        for count in range(len(active) + window):
-            if count < len(active):
-                pending[count] = pool.submit(solve_block, active[count])
-            done = count - window
-            if done < 0:
-                continue
-            if done % 8 == 0:
-                try:
-                    progress.check()
-                except BaseException:
-                    for f in pending.values():
-                        f.cancel()
-                    raise
-                progress.update("solving", 0.15 + 0.85 * done / len(active),
-                                detail=f"block {done:,} of {len(active):,}")
-            vol, iso_part, grad_part, owned, had_points = pending.pop(done).result()
-            blocks[tuple(int(x) for x in active[done])] = vol
-            iso_sum += iso_part
-            grad_sum += grad_part
-            owned_total += owned
-            solved += had_points
+    share = 0.75 if fit > 0 else 0.85  # of the solve's progress (the fit takes the rest)
+
+    def report(done):
+        progress.update("solving", 0.15 + share * done / len(active),
+                        detail=f"block {done:,} of {len(active):,}")
+
+    for done, result in _in_order(solve_block, active, threads, progress, 8, report):
+        vol, iso_part, grad_part, owned, had_points = result
+        blocks[tuple(int(x) for x in active[done])] = vol
+        iso_sum += iso_part
+        grad_sum += grad_part
+        owned_total += owned
+        solved += had_points
     if owned_total != len(points):  # cannot happen: every point's block is active
         raise RuntimeError(f"sparse Poisson: {owned_total} of {len(points)} points in blocks")
     iso = iso_sum / owned_total
     scale = grad_sum / owned_total if grad_sum > 0 else 1.0
+    seconds_fit = 0.0
+    if fit > 0:
+        t_fit = time.perf_counter()
+        residual = (point_values - iso) / np.maximum(point_grads, 1e-3 * scale)
+        del point_values
+        fit_blocks(blocks, grid, B, u_all, areas, residual, fit, (order, skey), nb, threads,
+                   progress, (0.9, 1.0))
+        del residual, point_grads
+        seconds_fit = time.perf_counter() - t_fit
     progress.update("solving", 1.0)
     info = {"poisson": {"iso": iso, "solver": "sparse", "coarse_ratio": ratio,
                         "coarse_shape": list(cshape), "block": B,
@@ -527,7 +549,124 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
                         "margin": m, "box": n, "threads": threads,
                         "active_blocks": len(active), "solved_blocks": solved,
                         "band_bytes": len(active) * (B + 1) ** 3 * 4,
-                        "sigma_voxels": sigma, "device": "cpu",
-                        "seconds_blocks": round(time.perf_counter() - t_loop, 3),
+                        "sigma_voxels": sigma, "fit_voxels": fit, "device": "cpu",
+                        "seconds_fit": round(seconds_fit, 3),
+                        "seconds_blocks": round(time.perf_counter() - t_loop - seconds_fit, 3),
                         "seconds": round(time.perf_counter() - t_start, 3)}}
     return SparsePoissonField(grid, blocks, B, coeffs, ratio, iso, scale, info), info
+
+
+def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: float,
+               sorted_points, nb, threads: int = 1, progress=None, span=(0.0, 1.0)) -> None:
+    """Pull the blocks' surface onto the points, in place: a local iso-level.
+
+    ``residual`` is each point's signed distance to the surface as solved (its field value
+    minus the iso level, over its gradient; positive outside). The Gaussian of the solve
+    leaves a bias there that follows the curvature (8.4e-6 of the bunny's 0.19 diagonal at
+    1 M points, 2x Open3D's screened solve). The residuals, clamped to :data:`FIT_CLAMP`
+    voxels, are averaged around every lattice point with area weights and a Gaussian of
+    ``width`` voxels (a normalised convolution: splat ``a r`` and ``a``, blur both, divide),
+    faded out away from the points (:data:`FIT_FADE`), and the field there is lowered by that
+    distance times its own gradient (so the surface moves by the distance, also where the
+    field is flat). The result is the same at every shared block plane up to rounding, and
+    meshing takes those planes from one block only, so the welding is unaffected.
+    ``sorted_points``: (order, keys) of the points by block, as :func:`prepare_field` sorts
+    them; ``nb`` the blocks a side.
+    """
+    progress = ensure(progress)
+    h = grid.spacing
+    order, skey = sorted_points
+    B = block
+    ms = int(math.ceil(3 * width))  # the Gaussian's reach, in voxels (< B)
+    L = B + 1 + 2 * ms
+    # one axis of the blur: from the block's padded lattice (L) to its own (B + 1)
+    x = np.arange(B + 1)[:, None] + ms
+    offset = x - np.arange(L)[None, :]
+    # truncated at its reach, so that lattice points farther from every point keep their
+    # values exactly
+    gauss = np.where(np.abs(offset) <= ms, np.exp(-0.5 * (offset / width) ** 2), 0.0
+                     ).astype(np.float32)
+    surface_density = FIT_AREA_OVERLAP * 2 * np.pi * width**2 * h**2
+    threshold = FIT_FADE * surface_density
+    r = np.clip(residual, -FIT_CLAMP * h, FIT_CLAMP * h)
+    weighted = areas * r
+    steps = np.array([nb[1] * nb[2], nb[2], 1], dtype=np.int64)
+    offsets = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+
+    def blur(values, idx, w):
+        v = np.bincount(idx, weights=(w * values[:, None]).ravel(), minlength=L**3)
+        v = (gauss @ v.astype(np.float32).reshape(L, L * L)).reshape(B + 1, L, L)
+        return np.matmul(gauss, v) @ gauss.T
+
+    def correction(key):
+        bidx = np.asarray(key)
+        nbrs = bidx + offsets
+        nbrs = nbrs[((nbrs >= 0) & (nbrs < nb)).all(axis=1)]
+        nkeys = nbrs @ steps
+        lo = np.searchsorted(skey, nkeys, side="left")
+        hi = np.searchsorted(skey, nkeys, side="right")
+        parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
+        if not parts:
+            return None
+        sel = np.concatenate(parts)
+        ul = u_all[sel] - (bidx * B - ms)
+        inside = ((ul >= 0) & (ul < L - 1)).all(axis=1)
+        if not inside.any():
+            return None
+        sel, ul = sel[inside], ul[inside]
+        idx, w = _splat_weights(ul, (L, L, L))
+        idx = idx.ravel()
+        num = blur(weighted[sel], idx, w)
+        den = blur(areas[sel], idx, w)
+        # distance = num / den * min(1, den / threshold)^2 * |grad chi|, in place (a few
+        # temporaries of a block's size instead of a dozen)
+        fade = np.multiply(den, np.float32(1.0 / threshold))
+        np.minimum(fade, np.float32(1.0), out=fade)
+        np.multiply(fade, fade, out=fade)
+        np.maximum(den, np.float32(1e-30), out=den)
+        np.divide(num, den, out=num)
+        np.multiply(num, fade, out=num)
+        g = np.gradient(blocks[key], h)
+        np.multiply(g[0], g[0], out=fade)
+        for gc in g[1:]:
+            np.multiply(gc, gc, out=gc)
+            np.add(fade, gc, out=fade)
+        np.sqrt(fade, out=fade)
+        return np.multiply(num, fade, out=num)
+
+    keys = list(blocks)
+
+    def report(done):
+        progress.update("solving", span[0] + (span[1] - span[0]) * done / len(keys),
+                        detail=f"fitting block {done:,} of {len(keys):,}")
+
+    for done, delta in _in_order(correction, keys, threads, progress, 16, report):
+        if delta is not None:  # in place: each correction reads its own block only
+            block_values = blocks[keys[done]]
+            np.subtract(block_values, delta, out=block_values, casting="unsafe")
+
+
+def _in_order(fn, items, threads: int, progress, every: int, report):
+    """``fn`` over ``items`` in ``threads`` threads, yielding (index, result) in the items'
+    order with at most 4 per thread in flight (memory stays bounded); every ``every`` results
+    a cancel check (the pending ones are dropped) and ``report(index)``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    window = 4 * threads
+    with ThreadPoolExecutor(threads) as pool:
+        pending = {}
+        for count in range(len(items) + window):
+            if count < len(items):
+                pending[count] = pool.submit(fn, items[count])
+            done = count - window
+            if done < 0:
+                continue
+            if done % every == 0:
+                try:
+                    progress.check()
+                except BaseException:
+                    for f in pending.values():
+                        f.cancel()
+                    raise
+                report(done)
+            yield done, pending.pop(done).result()

@@ -28,6 +28,12 @@ class PoissonSettings:
                                 ("sparse", "Sparse", "A coarse solve plus blocks along the "
                                  "surface")),
                        label="Solver", advanced=True, cli="--poisson-solver")
+    fit: float = spec(0.75, "Pull the surface onto the points: the sparse solver (dense "
+                      "scans) averages each point's distance to the solved surface over this "
+                      "many voxels and moves the surface by it, at most 0.2 voxels (0: off; the "
+                      "dense solver, for sparse clouds, does not fit)",
+                      label="Fit to Points (voxels)", min=0.0, max=4.0, advanced=True,
+                      cli="--poisson-fit")
     device: str = spec("cpu", "Where the spectral solve runs: numpy/scipy on the CPU, torch.fft "
                        "on CUDA", choices=DEVICES, ui=False, cli="--poisson-device",
                        label="Device")
