@@ -29,9 +29,12 @@ bench/setup_open3d.sh). Without ``--rows``/``--args`` the project runs once, at 
 - Chamfer %diag and NC: core.metrics.evaluate with ``--score-samples`` samples on each surface:
   the mean of the two one-sided mean distances (exact point-to-triangle distances, not distances
   between samples) as a percentage of the ground truth's bounding-box diagonal, and the normal
-  consistency. Two floor rows: the ground truth scored against itself (seeds 0 and 1; with exact
-  distances its Chamfer is 0 up to rounding: sampling adds no bias) and what sampling does add,
-  the spread: the first row scored again with other seeds, |difference|.
+  consistency; beside them the mesh-to-truth error split in two (``near %diag``: the mean over
+  the mesh within 0.2 % of the diagonal of the truth, the surface along the points; ``far area
+  %``: how much of the mesh lies farther, surface invented across holes). Two floor rows: the
+  ground truth scored against itself (seeds 0 and 1; with exact distances its Chamfer is 0 up
+  to rounding: sampling adds no bias) and what sampling does add, the spread: the first row
+  scored again with other seeds, |difference|.
 
 Open3D's mesh is scored whole (no density trim), as bench/run_all.py and bench/normals_bench.py
 score it; ``--open3d-trim 0.05`` removes the vertices below that density quantile first.
@@ -55,6 +58,7 @@ from common import OPEN3D_PYTHON, ROOT, SHARED, machine, open3d_available, table
 
 from blender_sdf_recon import core
 from blender_sdf_recon.core import meshio, metrics, shapes
+from blender_sdf_recon.core.mesh import MeshDistance
 
 PROJECT_PYTHON = ROOT / ".venv" / "bin" / "python"
 WORKER = ROOT / "bench" / "open3d_worker.py"
@@ -130,9 +134,22 @@ def repeated(ns, cmd, tmp, read_run) -> dict:
     return best
 
 
+#: the near/far split of the mesh-to-truth distances, as a fraction of the truth's diagonal
+#: (0.2 %: about 3 voxels of a 1,024 grid on the bunny)
+NEAR = 0.002
+
+
 def score(mesh, gt, ns, seed=0) -> dict:
     t0 = time.perf_counter()
     m = metrics.evaluate(mesh, gt, samples=ns.score_samples, emd_samples=0, seed=seed)
+    # where the mesh-to-truth error comes from: the surface along the points (near) and the
+    # surface a method invents across holes (far), from a sample of their own
+    pts, _ = core.sample_surface(mesh, 200_000, seed + 7)
+    d, _, _ = MeshDistance(gt).query(pts)
+    cut = NEAR * gt.diagonal()
+    near = d <= cut
+    m["near_mean_rel"] = float(d[near].mean() / gt.diagonal()) if near.any() else float("nan")
+    m["far_area_share"] = float(1 - near.mean())
     m["score_seconds"] = time.perf_counter() - t0
     return m
 
@@ -248,7 +265,9 @@ def main():
             print(f"{r['row']}: wall {r['wall']:.1f} s, solve {r['solve'] or 0:.1f} s, peak "
                   f"{r['peak'] / 1e9:.2f} GB, {r['faces']:,} faces, Chamfer "
                   f"{100 * r['metrics']['chamfer_l1_rel']:.4f} %, NC "
-                  f"{r['metrics']['normal_consistency']:.4f} (scored in "
+                  f"{r['metrics']['normal_consistency']:.4f}, near mean "
+                  f"{100 * r['metrics']['near_mean_rel']:.5f} %, far area "
+                  f"{100 * r['metrics']['far_area_share']:.2f} % (scored in "
                   f"{r['metrics']['score_seconds']:.0f} s)", flush=True)
             if any("metrics" in done for done in results):
                 del r["mesh"]  # only the first scored mesh is kept (the floor rescores it)
@@ -269,17 +288,21 @@ def main():
         for f in floors:
             print(f"{f[0]}: Chamfer {f[1]:.5f} %, NC {f[2]:.5f}", flush=True)
 
-    headers = ["row", "points", "wall s", "solve s", "peak GB", "Chamfer %diag", "NC", "faces"]
+    headers = ["row", "points", "wall s", "solve s", "peak GB", "Chamfer %diag", "NC",
+               "near %diag", "far area %", "faces"]
     rows = []
     for r in results:
         if "error" in r:
-            rows.append([r["row"], f"{ns.points:,}", r["wall"], "", "", "failed", "", ""])
+            rows.append([r["row"], f"{ns.points:,}", r["wall"], "", "", "failed", "", "", "",
+                         ""])
             continue
         rows.append([r["row"], f"{ns.points:,}", r["wall"],
                      "" if r["solve"] is None else r["solve"], r["peak"] / 1e9,
                      f"{100 * r['metrics']['chamfer_l1_rel']:.4f}",
-                     f"{r['metrics']['normal_consistency']:.4f}", f"{r['faces']:,}"])
-    rows += [[f[0], "", "", "", "", f"{f[1]:.5f}", f"{f[2]:.5f}", ""] for f in floors]
+                     f"{r['metrics']['normal_consistency']:.4f}",
+                     f"{100 * r['metrics']['near_mean_rel']:.5f}",
+                     f"{100 * r['metrics']['far_area_share']:.2f}", f"{r['faces']:,}"])
+    rows += [[f[0], "", "", "", "", f"{f[1]:.5f}", f"{f[2]:.5f}", "", "", ""] for f in floors]
     text = table(headers, rows)
     args_note = "; ".join(f"`{r['row']}` = `{r['args'] or '(defaults)'}`"
                           for r in results if "args" in r)
@@ -297,7 +320,10 @@ def main():
         + (f" (best wall of {ns.repeat})" if ns.repeat > 1 else "") + ". Chamfer (mean of the "
         "two one-sided mean distances, % of the ground truth's diagonal) and normal consistency "
         f"from core.metrics.evaluate with {ns.score_samples:,} samples on each surface and exact "
-        "point-to-triangle distances"
+        "point-to-triangle distances; near %diag is the mean distance to the truth of 200,000 "
+        f"samples of the mesh within {100 * NEAR:g} % of the diagonal from it (the surface "
+        "along the points), far area % the share of the mesh farther (surface invented across "
+        "holes, such as the bunny's open base)"
         + ("." if ns.no_floor else "; the floor rows are the truth against itself and the "
            "seed-to-seed spread of one row's score."))
     if ns.points >= 10_000_000:
