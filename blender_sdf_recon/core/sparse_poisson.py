@@ -21,8 +21,8 @@ by an amount that follows the curvature; :func:`fit_blocks` then pulls it back o
 points (``poisson.fit``: a local iso level from the points' own residuals). Each block is
 meshed by marching cubes on its own lattice, whose last planes are taken from the neighbouring
 block so that shared vertices are computed from the same values, and the blocks' vertices are
-welded. tests/test_sparse_poisson.py checks
-the field against the dense solve on grids where both fit.
+welded. tests/test_sparse_poisson.py checks the field against the dense solve on grids where
+both fit.
 """
 
 from __future__ import annotations
@@ -562,14 +562,14 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
 
     ``residual`` is each point's signed distance to the surface as solved (its field value
     minus the iso level, over its gradient; positive outside). The Gaussian of the solve
-    leaves a bias there that follows the curvature (8.4e-6 of the bunny's 0.19 diagonal at
-    1 M points, 2x Open3D's screened solve). The residuals, clamped to :data:`FIT_CLAMP`
-    voxels, are averaged around every lattice point with area weights and a Gaussian of
-    ``width`` voxels (a normalised convolution: splat ``a r`` and ``a``, blur both, divide),
-    faded out away from the points (:data:`FIT_FADE`), and the field there is lowered by that
-    distance times its own gradient (so the surface moves by the distance, also where the
-    field is flat). The result is the same at every shared block plane up to rounding, and
-    meshing takes those planes from one block only, so the welding is unaffected.
+    leaves a bias there that follows the curvature (on 1 M bunny points, before the fit, the
+    mesh's mean distance to the truth along the points was twice Open3D's screened solve's).
+    The residuals, clamped to :data:`FIT_CLAMP` voxels, are averaged around every lattice
+    point with area weights and a Gaussian of ``width`` voxels (a normalised convolution:
+    splat ``a r`` and ``a``, blur both, divide), faded out away from the points
+    (:data:`FIT_FADE`), and the field there is lowered by that distance times its own gradient
+    (so the surface moves by the distance, also where the field is flat). Meshing takes every
+    plane two blocks share from one of them only, so the welding is unaffected.
     ``sorted_points``: (order, keys) of the points by block, as :func:`prepare_field` sorts
     them; ``nb`` the blocks a side.
     """
