@@ -461,13 +461,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
         padded box; with the sums over the points it owns for the iso level and the scale."""
         start = bidx * B - m  # the padded box's first fine lattice index
         # the points whose splat stencil falls in the box
-        nbrs = bidx + neighbour_offsets
-        nbrs = nbrs[((nbrs >= 0) & (nbrs < nb)).all(axis=1)]
-        nkeys = nbrs @ steps
-        lo = np.searchsorted(skey, nkeys, side="left")
-        hi = np.searchsorted(skey, nkeys, side="right")
-        parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
-        sel = np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
+        sel = _points_in_blocks(bidx + neighbour_offsets, nb, steps, order, skey)
         if len(sel):
             ul = u_all[sel] - start
             sel = sel[((ul >= 0) & (ul < n - 1)).all(axis=1)]
@@ -600,15 +594,9 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
 
     def correction(key):
         bidx = np.asarray(key)
-        nbrs = bidx + offsets
-        nbrs = nbrs[((nbrs >= 0) & (nbrs < nb)).all(axis=1)]
-        nkeys = nbrs @ steps
-        lo = np.searchsorted(skey, nkeys, side="left")
-        hi = np.searchsorted(skey, nkeys, side="right")
-        parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
-        if not parts:
+        sel = _points_in_blocks(bidx + offsets, nb, steps, order, skey)
+        if not len(sel):
             return None
-        sel = np.concatenate(parts)
         ul = u_all[sel] - (bidx * B - ms)
         inside = ((ul >= 0) & (ul < L - 1)).all(axis=1)
         if not inside.any():
@@ -644,6 +632,18 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
         if delta is not None:  # in place: each correction reads its own block only
             block_values = blocks[keys[done]]
             np.subtract(block_values, delta, out=block_values, casting="unsafe")
+
+
+def _points_in_blocks(nbrs, nb, steps, order, skey) -> np.ndarray:
+    """Indices of the points in the blocks ``nbrs`` (K, 3) that lie on the grid of ``nb``
+    blocks a side, from the points sorted by block key (``order``, ``skey``; keys
+    ``block @ steps``)."""
+    nbrs = nbrs[((nbrs >= 0) & (nbrs < nb)).all(axis=1)]
+    nkeys = nbrs @ steps
+    lo = np.searchsorted(skey, nkeys, side="left")
+    hi = np.searchsorted(skey, nkeys, side="right")
+    parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
+    return np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
 
 
 def _in_order(fn, items, threads: int, progress, every: int, report):
