@@ -195,10 +195,11 @@ def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
                           str(tmp_path / "one.safetensors")], capture_output=True, text=True,
                          env=env, timeout=300)
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                          "--nproc-per-node", "2", "-m", "blender_sdf_recon", *args, "--out",
+                          "--nproc-per-node", "2", "--tee", "2",  # workers' stderr too
+                          "-m", "blender_sdf_recon", *args, "--out",
                           str(tmp_path / "two.safetensors")], capture_output=True, text=True,
                          env=env, timeout=300)
-    assert one.returncode == 0 and two.returncode == 0, two.stderr[-2000:]
+    assert one.returncode == 0 and two.returncode == 0, two.stderr[-4000:]
     lines = [json.loads(x) for x in two.stdout.splitlines() if x.startswith("{")]
     assert len(lines) == 1 and lines[0]["world_size"] == 2
     single = json.loads(one.stdout.strip().splitlines()[-1])

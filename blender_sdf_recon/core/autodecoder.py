@@ -499,6 +499,14 @@ class _Dist:
 
     def close(self):
         if self.owned and self.dist.is_initialized():
+            # DistributedDataParallel's reducer holds the group through reference cycles; left
+            # to the interpreter's exit, gloo's threads were torn down unjoined and one rank in
+            # about eight died of SIGABRT ("terminate called without an active exception")
+            # after its work was done. Collect it and wait for every rank, then destroy.
+            import gc
+
+            gc.collect()
+            self.dist.barrier()
             self.dist.destroy_process_group()
 
 
