@@ -145,29 +145,48 @@ def requery_after_merge(points, d, idx, labels, progress=None):
     distance; only the others are asked again. The same neighbour sets as a fresh query (the
     order of exactly equal distances aside), for a fraction of its cost when few points merged;
     a fresh query when many did."""
-    from scipy.spatial import cKDTree
+    from .neighbors import tree_of
 
     n_old, n_new = len(labels), len(points)
     sizes = np.bincount(labels, minlength=n_new)
     if (sizes > 1).sum() > 0.05 * n_new:
         return knn(points, K, progress)
-    multi = sizes[labels] > 1
-    touched = multi | multi[np.minimum(idx, n_old - 1)].any(axis=1) | ~np.isfinite(d).all(axis=1)
+    # "no neighbour" is index n_old: it maps to False here, and its row is asked again below
+    multi = np.zeros(n_old + 1, dtype=bool)
+    multi[:n_old] = sizes[labels] > 1
     first = np.full(n_new, n_old, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n_old))
-    again = touched[first] | (sizes > 1)
-    merged_at = points[sizes > 1]
+    old_idx = idx[first]
+    new_d = d[first]
+    hit = multi[old_idx]
+    touched = np.logical_or.reduce(hit, axis=1) if hit.shape[1] else np.zeros(n_new, bool)
+    del hit
+    again = touched | multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])
+    tree = tree_of(points)
+    merged_at = np.nonzero(sizes > 1)[0]
     if len(merged_at):
-        near, _ = cKDTree(merged_at).query(points, k=1, workers=-1)
-        again |= near <= d[first, -1]
+        # rows that a merged point now lies within the K-th distance of: the points within
+        # a radius of a merged point (a ball query per merged point, not a query per row),
+        # then each row's own distance; rows whose K-th distance exceeds the radius (a few
+        # times the typical one) are asked again anyway, so the balls stay small
+        kth = new_d[:, -1]
+        settled = kth[~again]
+        radius = 4.0 * float(np.median(settled)) if len(settled) else 0.0
+        again |= ~(kth <= radius)
+        near = tree.query_ball_point(points[merged_at], r=radius, workers=-1,
+                                     return_sorted=False)
+        cand = np.unique(np.concatenate([np.asarray(c, dtype=np.int64) for c in near]))
+        if len(cand):
+            gap, _ = tree_of(points[merged_at]).query(points[cand], k=1, workers=-1)
+            again[cand[gap <= new_d[cand, -1]]] = True
     if progress is not None:
         progress.check()
-    new_d = d[first]
-    new_idx = labels[np.minimum(idx[first], n_old - 1)]
+    np.minimum(old_idx, n_old - 1, out=old_idx)
+    new_idx = labels[old_idx]
+    del old_idx
     rows = np.nonzero(again)[0]
     if len(rows):
         k = int(min(K, n_new - 1))
-        tree = cKDTree(points)
         dd, ii = tree.query(points[rows], k=k + 1, workers=-1)
         new_d[rows, :k], new_idx[rows, :k] = dd[:, 1:], ii[:, 1:]
     return new_d, new_idx
