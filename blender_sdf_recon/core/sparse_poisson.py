@@ -61,10 +61,13 @@ COARSE_CELLS = 256
 COARSE_PAD = 8
 #: points splatted at once onto the coarse grid (their (N, 8) indices and weights: 128 MB)
 SPLAT_CHUNK = 1 << 20
-#: bytes per point the sparse solve holds beside the job's own copy (local indices, block
-#: keys and order, weighted normals, areas, the fit's values, gradients and residuals; the
-#: areas' neighbour query is the k-d tree's stage)
+#: bytes per point the sparse solve holds beside the job's own copy (block keys and their
+#: sort, the points' lattice coordinates, weighted normals and areas in block order, the
+#: fit's values, gradients and residuals; the areas' neighbour query is the k-d tree's stage)
 POINT_BYTES = 134
+#: voxels per side of the cells the points are sorted by (divides BLOCK): a padded box's points
+#: are read from the cells it overlaps
+CELL = 8
 #: threads solving blocks at once (at most the CPU count)
 THREADS = 4
 #: a block is solved when a point lies within this many fine voxels of it
@@ -349,7 +352,10 @@ def estimate_bytes(grid: Grid, points: np.ndarray | None = None, block: int = BL
     # spectra, then the float64 crop and its spline coefficients
     coarse_bytes = coarse * (8 + 4 + 4 + 4) + 2 * 8 * float(np.prod(cshape, dtype=np.float64))
     if points is not None and len(points):
-        active = len(point_blocks(points, grid, block)) * 1.08  # + the coarse surface's blocks
+        # every 4th point of a dense cloud flags the same blocks (1 M bunny points: 3,125 of
+        # them, 0.03 s instead of 0.12, and the estimate is asked several times a job)
+        stride = max(1, len(points) // 250_000)
+        active = len(point_blocks(points[::stride], grid, block)) * 1.08  # + coarse surface
     else:
         nb = max(math.ceil((s - 1) / block) for s in grid.shape)
         active = BLOCKS_PER_AREA * nb**2
@@ -439,32 +445,27 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
     active = np.argwhere(flags)
     del flags
 
-    # points sorted by block, to gather each padded box's points
+    # the points reordered by cell (their lattice coordinates, weighted normals and areas), so
+    # that a padded box's points are contiguous runs of a few more than it holds; from the
+    # input order, a block's 27 neighbours' points (19 M rows for 1 M points) cost 1.5 s a loop
     u_all = (points - origin) / h
-    pb = np.floor(u_all / B).astype(np.int64)
-    np.clip(pb, 0, nb - 1, out=pb)
-    steps = np.array([nb[1] * nb[2], nb[2], 1], dtype=np.int64)
-    key = pb @ steps
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
+    cells = _PointCells(u_all, nb * (B // CELL))
+    u_all = u_all[cells.order]
+    vectors = vectors[cells.order]
+    areas = areas[cells.order]
+    cells.order = None
     m = margin_cells(ratio)
-    reach = int(math.ceil(m / B))
     n = _box(B, ratio)
     mult = local_multiplier(n, h, ratio, sigma)
     interp = _interp_matrix(B, ratio)
     kc = B // ratio + 4
-    rng = range(-reach, reach + 1)
-    neighbour_offsets = np.array([[a, b, c] for a in rng for b in rng for c in rng])
 
     def solve_block(bidx):
         """One block: the coarse part interpolated, plus the local solve of the points in its
         padded box; with the sums over the points it owns for the iso level and the scale."""
         start = bidx * B - m  # the padded box's first fine lattice index
         # the points whose splat stencil falls in the box
-        sel = _points_in_blocks(bidx + neighbour_offsets, nb, steps, order, skey)
-        if len(sel):
-            ul = u_all[sel] - start
-            sel = sel[((ul >= 0) & (ul < n - 1)).all(axis=1)]
+        sel = cells.within(u_all, start, start + n - 1)
         c0 = bidx * B // ratio - 1  # first coarse coefficient index the block's spline uses
         csub = coeffs[c0[0] + 2: c0[0] + 2 + kc, c0[1] + 2: c0[1] + 2 + kc,
                       c0[2] + 2: c0[2] + 2 + kc]
@@ -483,7 +484,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
             local = fft.irfftn(acc, s=(n, n, n), workers=1)
             vol += local[m: m + B + 1, m: m + B + 1, m: m + B + 1]
         vol = vol.astype(np.float32)
-        own = sel[(pb[sel] == bidx).all(axis=1)] if len(sel) else sel
+        own = cells.among(bidx * (B // CELL), (bidx + 1) * (B // CELL) - 1)
         iso_part = grad_part = 0.0
         if len(own):
             ul = u_all[own] - bidx * B
@@ -532,7 +533,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
         t_fit = time.perf_counter()
         residual = (point_values - iso) / np.maximum(point_grads, 1e-3 * scale)
         del point_values
-        fit_blocks(blocks, grid, B, u_all, areas, residual, fit, (order, skey), nb, threads,
+        fit_blocks(blocks, grid, B, u_all, areas, residual, fit, cells,
                    progress, (0.9, 1.0))
         del residual, point_grads
         seconds_fit = time.perf_counter() - t_fit
@@ -551,7 +552,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
 
 
 def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: float,
-               sorted_points, nb, threads: int = 1, progress=None, span=(0.0, 1.0)) -> None:
+               cells, progress=None, span=(0.0, 1.0)) -> None:
     """Pull the blocks' surface onto the points, in place: a local iso-level.
 
     ``residual`` is each point's signed distance to the surface as solved (its field value
@@ -564,12 +565,11 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
     (:data:`FIT_FADE`), and the field there is lowered by that distance times its own gradient
     (so the surface moves by the distance, also where the field is flat). Meshing takes every
     plane two blocks share from one of them only, so the welding is unaffected.
-    ``sorted_points``: (order, keys) of the points by block, as :func:`prepare_field` sorts
-    them; ``nb`` the blocks a side.
+    The points (``u_all``, ``areas``, ``residual``) come in the order of ``cells`` (a
+    :class:`_PointCells`), as :func:`prepare_field` sorts them.
     """
     progress = ensure(progress)
     h = grid.spacing
-    order, skey = sorted_points
     B = block
     ms = int(math.ceil(3 * width))  # the Gaussian's reach, in voxels (< B)
     L = B + 1 + 2 * ms
@@ -584,28 +584,24 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
     threshold = FIT_FADE * surface_density
     r = np.clip(residual, -FIT_CLAMP * h, FIT_CLAMP * h)
     weighted = areas * r
-    steps = np.array([nb[1] * nb[2], nb[2], 1], dtype=np.int64)
-    offsets = np.array([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
 
-    def blur(values, idx, w):
-        v = np.bincount(idx, weights=(w * values[:, None]).ravel(), minlength=L**3)
-        v = (gauss @ v.astype(np.float32).reshape(L, L * L)).reshape(B + 1, L, L)
-        return np.matmul(gauss, v) @ gauss.T
+    def blur(sel, idx, w):
+        """The splats of ``a r`` and ``a`` blurred: (2, B + 1, B + 1, B + 1), in one pass."""
+        v = np.bincount(np.concatenate([idx, idx + L**3]),
+                        weights=np.concatenate([(w * weighted[sel, None]).ravel(),
+                                                (w * areas[sel, None]).ravel()]),
+                        minlength=2 * L**3).astype(np.float32)
+        v = np.matmul(gauss, v.reshape(2, L, L * L)).reshape(2 * (B + 1), L, L)
+        return (np.matmul(gauss, v) @ gauss.T).reshape(2, B + 1, B + 1, B + 1)
 
     def correction(key):
         bidx = np.asarray(key)
-        sel = _points_in_blocks(bidx + offsets, nb, steps, order, skey)
+        sel = cells.within(u_all, bidx * B - ms, bidx * B - ms + L - 1)
         if not len(sel):
             return None
         ul = u_all[sel] - (bidx * B - ms)
-        inside = ((ul >= 0) & (ul < L - 1)).all(axis=1)
-        if not inside.any():
-            return None
-        sel, ul = sel[inside], ul[inside]
         idx, w = _splat_weights(ul, (L, L, L))
-        idx = idx.ravel()
-        num = blur(weighted[sel], idx, w)
-        den = blur(areas[sel], idx, w)
+        num, den = blur(sel, idx.ravel(), w)
         # distance = num / den * min(1, den / threshold)^2 * |grad chi|, in place (a few
         # temporaries of a block's size instead of a dozen)
         fade = np.multiply(den, np.float32(1.0 / threshold))
@@ -628,22 +624,53 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
         progress.update("solving", span[0] + (span[1] - span[0]) * done / len(keys),
                         detail=f"fitting block {done:,} of {len(keys):,}")
 
-    for done, delta in _in_order(correction, keys, threads, progress, 16, report):
+    # one thread: its matrix products use the BLAS's own threads, and two Python threads made
+    # the pass slower (1 M points: 3.9-4.0 s against 3.4-3.6 s, two runs each)
+    for done, delta in _in_order(correction, keys, 1, progress, 16, report):
         if delta is not None:  # in place: each correction reads its own block only
             block_values = blocks[keys[done]]
             np.subtract(block_values, delta, out=block_values, casting="unsafe")
 
 
-def _points_in_blocks(nbrs, nb, steps, order, skey) -> np.ndarray:
-    """Indices of the points in the blocks ``nbrs`` (K, 3) that lie on the grid of ``nb``
-    blocks a side, from the points sorted by block key (``order``, ``skey``; keys
-    ``block @ steps``)."""
-    nbrs = nbrs[((nbrs >= 0) & (nbrs < nb)).all(axis=1)]
-    nkeys = nbrs @ steps
-    lo = np.searchsorted(skey, nkeys, side="left")
-    hi = np.searchsorted(skey, nkeys, side="right")
-    parts = [order[a:b] for a, b in zip(lo, hi, strict=True) if b > a]
-    return np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
+class _PointCells:
+    """Points sorted by the :data:`CELL`-voxel cell they lie in (``u``: lattice coordinates,
+    ``nc`` cells a side; points outside are counted in the nearest cell), to find the points of
+    a box of the lattice as contiguous runs of the sorted order. ``order`` sorts the points
+    (the caller reorders its arrays by it); the indices returned are into the sorted arrays."""
+
+    def __init__(self, u: np.ndarray, nc):
+        self.nc = np.asarray(nc, dtype=np.int64)
+        pc = np.floor(u / CELL).astype(np.int64)
+        np.clip(pc, 0, self.nc - 1, out=pc)
+        self.steps = np.array([self.nc[1] * self.nc[2], self.nc[2], 1], dtype=np.int64)
+        key = pc @ self.steps
+        del pc
+        self.order = np.argsort(key, kind="stable")
+        self.keys = key[self.order]
+
+    def among(self, c0, c1) -> np.ndarray:
+        """Indices of the points in cells ``c0`` to ``c1`` (inclusive, (3,) each), ascending."""
+        c0 = np.maximum(c0, 0)
+        c1 = np.minimum(c1, self.nc - 1)
+        if (c1 < c0).any():
+            return np.empty(0, dtype=np.int64)
+        xs, ys = np.meshgrid(np.arange(c0[0], c1[0] + 1), np.arange(c0[1], c1[1] + 1),
+                             indexing="ij")
+        row = xs.ravel() * self.steps[0] + ys.ravel() * self.steps[1]
+        lo = np.searchsorted(self.keys, row + c0[2], side="left")
+        hi = np.searchsorted(self.keys, row + c1[2], side="right")
+        parts = [np.arange(a, b) for a, b in zip(lo.tolist(), hi.tolist(), strict=True) if b > a]
+        return np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
+
+    def within(self, u: np.ndarray, lo, hi) -> np.ndarray:
+        """Indices of the points whose (sorted) coordinates ``u`` lie in ``[lo, hi)`` on every
+        axis (lattice units), ascending."""
+        lo, hi = np.asarray(lo), np.asarray(hi)
+        sel = self.among(np.floor_divide(lo, CELL), np.floor_divide(hi - 1, CELL))
+        if len(sel):
+            ul = u[sel] - lo  # as the callers subtract it: the same points at the edges
+            sel = sel[((ul >= 0) & (ul < hi - lo)).all(axis=1)]
+        return sel
 
 
 def _in_order(fn, items, threads: int, progress, every: int, report):
