@@ -201,7 +201,7 @@ def normals(obj, mode: str, neighbors: int = 8) -> BackgroundTask:
 
 
 def remesh(obj, resolution: int, adaptive: bool = True, device: str = "cpu",
-           max_memory_gb: float = 4.0) -> BackgroundTask:
+           max_memory_gb: float = 8.0) -> BackgroundTask:
     """Re-extract a neural result from its saved decoder; the mesh is swapped in at finish."""
     record = pipeline.result_record(obj)
     if not record or not record.get("model_path"):

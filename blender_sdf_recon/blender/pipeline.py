@@ -172,7 +172,7 @@ def default_model_path(object_name: str, folder: str = "") -> str:
 
 
 def remesh_object(obj, resolution: int, adaptive: bool = True, progress=None,
-                  device: str = "cpu", max_memory_gb: float = 4.0):
+                  device: str = "cpu", max_memory_gb: float = 8.0):
     """Re-extract a neural result's surface from its saved decoder at ``resolution`` and swap the
     new mesh into the object (same object, transform and name). Returns the core result."""
     record = result_record(obj)

@@ -179,7 +179,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
 
 
 def remesh(model, resolution: int = 256, padding: float | None = None, adaptive: bool = True,
-           max_memory_gb: float = 4.0, device: str = "cpu",
+           max_memory_gb: float = 8.0, device: str = "cpu",
            progress: Progress | None = None) -> ReconstructionResult:
     """Extract the surface of a saved (or just trained) decoder at another resolution, without
     training. ``model``: a path, or the ``decoder`` of a neural ReconstructionResult. The grid

@@ -93,7 +93,9 @@ class _Common:
                                  max=200, label="Normal Neighbours", advanced=True)
     seed: int = spec(0, "Random seed: the same input and seed give the same mesh on the CPU",
                      min=0, max=2**31 - 1, label="Seed")
-    max_memory_gb: float = spec(4.0, "Refuse grids whose estimated memory use exceeds this",
+    max_memory_gb: float = spec(8.0, "Refuse jobs whose estimated memory use exceeds this "
+                                "(jobs that need more than 90 % of the free memory are "
+                                "refused too)",
                                 min=0.1, max=1024.0, label="Memory Limit (GB)", advanced=True)
 
 
