@@ -596,12 +596,34 @@ def test_the_neighbour_query_after_merging_is_the_fresh_one():
     rng = np.random.default_rng(0)
     p, _ = shapes.sample("torus", 40_000, seed=3)
     dup = rng.choice(len(p), 200, replace=False)
-    p = np.vstack([p, p[dup] + 1e-9 * rng.standard_normal((200, 3)), p[dup[:20]]])
+    # and a sparse patch whose K-th distances exceed the ball the merged points are asked with
+    # (those rows are asked again whole), duplicated points among them too
+    patch = 0.3 * rng.standard_normal((30, 3)) + 3.0
+    p = np.vstack([p, p[dup] + 1e-9 * rng.standard_normal((200, 3)), p[dup[:20]], patch,
+                   patch[:3]])
     d, idx = neighbors.knn(p, clean.K)
     labels = []
     q, _, merged = clean.merge_duplicates(p, None, 1e-6, d, idx, None, labels)
-    assert merged == 220
+    assert merged == 223
     d2, i2 = clean.requery_after_merge(q, d, idx, labels[0])
     d3, i3 = neighbors.knn(q, clean.K)
     assert np.array_equal(d2, d3)
     assert (np.sort(i2, axis=1) == np.sort(i3, axis=1)).all()
+
+
+def test_the_neighbour_query_in_the_trees_order_is_the_plain_one():
+    """knn asks the tree in its own leaf order (cache-friendly) and returns rows in the
+    points' order: the same as one plain query, in blocks or not."""
+    from scipy.spatial import cKDTree
+
+    from blender_sdf_recon.core import neighbors
+
+    p, _ = shapes.sample("torus", 30_000, seed=1)
+    d0, i0 = cKDTree(p).query(p, k=clean.K + 1)
+    for block in (1 << 16, 4096):
+        tree = neighbors.tree_of(p)
+        d, i = neighbors.query(tree, p, k=clean.K + 1, block=block, order=tree.indices)
+        assert np.array_equal(d, d0)
+        assert (np.sort(i, axis=1) == np.sort(i0, axis=1)).all()
+    d, i = neighbors.knn(p, clean.K)
+    assert np.array_equal(d, d0[:, 1:])

@@ -361,3 +361,27 @@ def test_the_fit_leaves_the_surface_across_a_hole_alone(monkeypatch):
         near_moved += (diff & ~beyond).sum()
     assert far > 1000 and near_moved > 1000
     assert moved_far == 0
+
+
+def test_the_point_cells_find_exactly_the_points_of_a_box():
+    """The solver reads a padded box's points from the 8-voxel cells it overlaps (points
+    sorted by cell once): the same points as testing every point, at the grid's edges and
+    for points outside it (counted in the nearest cell) too."""
+    rng = np.random.default_rng(4)
+    nc = np.array([8, 6, 4])  # cells a side: 64 x 48 x 32 voxels
+    u = rng.uniform(-5, 70, size=(20_000, 3)) * np.array([1.0, 0.75, 0.5])
+    u[:50] = np.floor(u[:50])  # points exactly on cell faces
+    cells = sp._PointCells(u, nc)
+    us = u[cells.order]
+    for lo, hi in [((-9, -9, -9), (44, 44, 44)), ((23, 7, 0), (62, 46, 31)),
+                   ((56, 40, 24), (109, 93, 77)), ((8, 8, 8), (16, 16, 16)),
+                   ((80, 0, 0), (90, 10, 10))]:
+        lo, hi = np.array(lo), np.array(hi)
+        got = cells.within(us, lo, hi)
+        ul = us - lo
+        want = np.flatnonzero(((ul >= 0) & (ul < hi - lo)).all(axis=1))
+        assert np.array_equal(got, want), (lo, hi)
+    # a block's own points: the cells of the block, every point in exactly one block
+    owned = [cells.among(np.array(b) * 4, np.array(b) * 4 + 3)
+             for b in np.ndindex(2, 2, 1)]
+    assert np.array_equal(np.sort(np.concatenate(owned)), np.arange(len(u)))
