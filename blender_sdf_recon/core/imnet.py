@@ -260,7 +260,7 @@ class GANSettings:
                           label="Noise Size", advanced=True)
     width: int = spec(256, "Width of the generator's and critic's two hidden layers (IM-GAN: "
                       "2048)", min=8, max=8192, label="Width", advanced=True)
-    iterations: int = spec(2000, "Generator updates", min=1, max=10_000_000,
+    iterations: int = spec(15000, "Generator updates", min=1, max=10_000_000,
                            label="Iterations", advanced=True)
     critic_steps: int = spec(5, "Critic updates per generator update", min=1, max=100,
                              label="Critic Steps", advanced=True)
@@ -286,7 +286,12 @@ class GANSettings:
 
 _GAN_FAST = defaults(GANSettings)
 GAN_PRESETS = {
-    # chosen on the sofa and chair spaces of bench/imnet_bench.py (docs/benchmarks.md)
+    # chosen on the sofa and chair spaces of bench/imnet_bench.py (docs/benchmarks.md). The
+    # iterations by a feature-space check (COV / MMD of 48 generated features against the 16
+    # test shapes' encoded ones, Euclidean, mean of 5 seeds; Gaussian: sofa 0.91 / 0.267,
+    # chair 0.84 / 0.344): sofa 2,000 0.69 / 0.352, 6,000 0.83 / 0.284, 15,000 0.91 / 0.263,
+    # 30,000 0.83 / 0.255; chair 15,000 0.76 / 0.334, 30,000 0.80 / 0.326; width 512 or lr 3e-4
+    # at 6,000-10,000 no better. 15,000 iterations: about 4.5 min on one core
     "fast": _GAN_FAST,
     # the document's table: 128 -> 2048 -> 2048 -> 128 and 128 -> 2048 -> 2048 -> 1, Adam lr
     # 5e-5, betas (0.5, 0.999), eps 1e-8, batch 50; WGAN-GP's own lambda 10 and 5 critic steps;
