@@ -377,7 +377,7 @@ def test_the_point_cells_find_exactly_the_points_of_a_box():
                    ((56, 40, 24), (109, 93, 77)), ((8, 8, 8), (16, 16, 16)),
                    ((80, 0, 0), (90, 10, 10))]:
         lo, hi = np.array(lo), np.array(hi)
-        got = cells.within(us, lo, hi)
+        got, _ = cells.within(us, lo, hi)
         ul = us - lo
         want = np.flatnonzero(((ul >= 0) & (ul < hi - lo)).all(axis=1))
         assert np.array_equal(got, want), (lo, hi)

@@ -158,10 +158,7 @@ def requery_after_merge(points, d, idx, labels, progress=None):
     np.minimum.at(first, labels, np.arange(n_old))
     old_idx = idx[first]
     new_d = d[first]
-    hit = multi[old_idx]
-    touched = np.logical_or.reduce(hit, axis=1) if hit.shape[1] else np.zeros(n_new, bool)
-    del hit
-    again = touched | multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])
+    again = multi[old_idx].any(axis=1) | multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])
     tree = tree_of(points)
     merged_at = np.nonzero(sizes > 1)[0]
     if len(merged_at):

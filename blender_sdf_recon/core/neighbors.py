@@ -60,7 +60,8 @@ def knn(points: np.ndarray, k: int, progress=None, tree=None, phase: str | None 
     if k < 1:
         return np.empty((len(points), 0)), np.empty((len(points), 0), dtype=np.intp)
     tree = tree_of(points) if tree is None else tree
-    # asked in the tree's leaf order when the tree is over these very points
+    # asked in the tree's leaf order (its points, so neighbours in turn); any permutation of
+    # the rows gives the same results, so a tree of other points of the same count is safe
     order = tree.indices if tree.n == len(points) else None
     d, idx = query(tree, points, k=k + 1, progress=progress, phase=phase, span=span,
                    order=order)

@@ -61,8 +61,8 @@ COARSE_CELLS = 256
 COARSE_PAD = 8
 #: points splatted at once onto the coarse grid (their (N, 8) indices and weights: 128 MB)
 SPLAT_CHUNK = 1 << 20
-#: bytes per point the sparse solve holds beside the job's own copy (block keys and their
-#: sort, the points' lattice coordinates, weighted normals and areas in block order, the
+#: bytes per point the sparse solve holds beside the job's own copy (cell keys and their
+#: sort, the points' lattice coordinates, weighted normals and areas in cell order, the
 #: fit's values, gradients and residuals; the areas' neighbour query is the k-d tree's stage)
 POINT_BYTES = 134
 #: voxels per side of the cells the points are sorted by (divides BLOCK): a padded box's points
@@ -459,13 +459,17 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
     mult = local_multiplier(n, h, ratio, sigma)
     interp = _interp_matrix(B, ratio)
     kc = B // ratio + 4
+    fit = float(ps.fit)
+    if fit > 0:  # each point's value and gradient, for the fit's residuals
+        point_values = np.zeros(len(points))
+        point_grads = np.zeros(len(points))
 
     def solve_block(bidx):
         """One block: the coarse part interpolated, plus the local solve of the points in its
         padded box; with the sums over the points it owns for the iso level and the scale."""
         start = bidx * B - m  # the padded box's first fine lattice index
         # the points whose splat stencil falls in the box
-        sel = cells.within(u_all, start, start + n - 1)
+        sel, u_box = cells.within(u_all, start, start + n - 1)
         c0 = bidx * B // ratio - 1  # first coarse coefficient index the block's spline uses
         csub = coeffs[c0[0] + 2: c0[0] + 2 + kc, c0[1] + 2: c0[1] + 2 + kc,
                       c0[2] + 2: c0[2] + 2 + kc]
@@ -475,7 +479,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
         vol = (interp @ csub.reshape(kc, kc * kc)).reshape(B + 1, kc, kc)
         vol = np.matmul(interp, vol) @ interp.T
         if len(sel):
-            field = _splat_box(u_all[sel] - start, vectors[sel], n)
+            field = _splat_box(u_box, vectors[sel], n)
             spec = fft.rfftn(field, axes=(1, 2, 3), workers=1)
             del field
             spec *= mult
@@ -498,10 +502,6 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
                 point_grads[own] = grads
         return vol, iso_part, grad_part, len(own), bool(len(sel))
 
-    fit = float(getattr(ps, "fit", 0.0))
-    if fit > 0:
-        point_values = np.zeros(len(points))
-        point_grads = np.zeros(len(points))
     blocks = {}
     iso_sum = 0.0
     grad_sum = 0.0
@@ -596,10 +596,9 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
 
     def correction(key):
         bidx = np.asarray(key)
-        sel = cells.within(u_all, bidx * B - ms, bidx * B - ms + L - 1)
+        sel, ul = cells.within(u_all, bidx * B - ms, bidx * B - ms + L - 1)
         if not len(sel):
             return None
-        ul = u_all[sel] - (bidx * B - ms)
         idx, w = _splat_weights(ul, (L, L, L))
         num, den = blur(sel, idx.ravel(), w)
         # distance = num / den * min(1, den / threshold)^2 * |grad chi|, in place (a few
@@ -662,15 +661,14 @@ class _PointCells:
         parts = [np.arange(a, b) for a, b in zip(lo.tolist(), hi.tolist(), strict=True) if b > a]
         return np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
 
-    def within(self, u: np.ndarray, lo, hi) -> np.ndarray:
+    def within(self, u: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """Indices of the points whose (sorted) coordinates ``u`` lie in ``[lo, hi)`` on every
-        axis (lattice units), ascending."""
+        axis (lattice units), ascending, and their coordinates relative to ``lo``."""
         lo, hi = np.asarray(lo), np.asarray(hi)
         sel = self.among(np.floor_divide(lo, CELL), np.floor_divide(hi - 1, CELL))
-        if len(sel):
-            ul = u[sel] - lo  # as the callers subtract it: the same points at the edges
-            sel = sel[((ul >= 0) & (ul < hi - lo)).all(axis=1)]
-        return sel
+        ul = u[sel] - lo  # the box's own coordinates: the splat takes these very values
+        inside = ((ul >= 0) & (ul < hi - lo)).all(axis=1)
+        return sel[inside], ul[inside]
 
 
 def _in_order(fn, items, threads: int, progress, every: int, report):
