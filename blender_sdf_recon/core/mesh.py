@@ -132,6 +132,63 @@ class Mesh:
         return Mesh(self.vertices[used], remap[faces], dict(self.info))
 
 
+#: Taubin's pair of steps (lambda, mu): a shrinking Laplacian step and a slightly larger
+#: inflating one, so that one pass removes the lattice's facet noise without shrinking the
+#: surface (G. Taubin, "A signal processing approach to fair surface design", 1995; pass-band
+#: k = 1/lambda + 1/mu = 0.11)
+TAUBIN = (0.5, -0.53)
+
+
+def taubin_smooth(mesh: Mesh, passes: int = 1, steps: tuple[float, float] = TAUBIN,
+                  progress=None, in_place: bool = False) -> Mesh:
+    """``mesh`` with its vertices smoothed by ``passes`` Taubin passes (each a Laplacian step
+    of ``steps[0]`` then one of ``steps[1]``, uniform neighbour weights); faces unchanged.
+
+    The neighbour sums come from the faces alone (each face adds its other two corners to a
+    corner, so on a closed surface every neighbour counts twice, as the faces around a vertex
+    are as many as its neighbours): no adjacency is built, and the memory is a few arrays of
+    the face count. Positions are smoothed in float32 around their centre (the displacements
+    are a fraction of an edge) and added to the float64 vertices. ``progress`` (optional) is
+    checked before every step of every coordinate, for cancel. A vertex in no face stays where
+    it is. ``in_place``: move ``mesh``'s own vertices (and return it) instead of a copy's."""
+    if passes <= 0 or mesh.num_faces == 0:
+        return mesh
+    # every temporary is one value per vertex or per face and reused: on a large mesh fresh
+    # pages cost more than the arithmetic (the corners' columns are read strided, not copied)
+    n = mesh.num_vertices
+    faces = mesh.faces
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    count = np.bincount(faces.ravel(), minlength=n).astype(np.float32)
+    inv = (1.0 / np.maximum(2.0 * count, 1.0)).astype(np.float32)
+    lonely = np.flatnonzero(count == 0)
+    out = mesh if in_place else Mesh(mesh.vertices.copy(), faces, dict(mesh.info))
+    centre = out.vertices.mean(axis=0)
+    x, x0 = np.empty(n, np.float32), np.empty(n, np.float32)
+    s, t = np.empty(len(faces), np.float32), np.empty(len(faces), np.float32)
+    for k in range(3):
+        col = out.vertices[:, k]
+        np.subtract(col, centre[k], out=x, casting="same_kind")
+        x0[:] = x
+        for _ in range(passes):
+            for step in steps:
+                if progress is not None:  # a step of 20 M faces is about 0.2 s
+                    progress.check()
+                np.take(x, a, out=s)
+                s += np.take(x, b, out=t)
+                s += np.take(x, c, out=t)
+                lap = np.bincount(a, s, n)
+                lap += np.bincount(b, s, n)
+                lap += np.bincount(c, s, n)
+                lap -= count * x  # each face also added the vertex itself
+                lap *= inv
+                lap -= x  # the neighbours' mean minus the vertex
+                lap[lonely] = 0.0
+                x += np.float32(step) * lap.astype(np.float32)
+        x -= x0
+        col += x
+    return out
+
+
 def sample_surface(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``count`` points drawn uniformly by area on the surface, with their face normals."""
     if mesh.num_faces == 0:

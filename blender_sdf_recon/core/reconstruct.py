@@ -165,7 +165,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         t0 = time.perf_counter()
         mesh, removed = post(mesh)
         stats["trimmed_faces"] = removed
-        timings["trim"] = time.perf_counter() - t0
+        # the method's own step on the mesh (Poisson: smoothing, then the optional trim)
+        timings["post"] = time.perf_counter() - t0
     if mesh.num_faces == 0:
         raise NoSurfaceError("no surface found: nothing is left of the surface.")
     mesh.vertices += origin  # float64: the offset's digits are kept

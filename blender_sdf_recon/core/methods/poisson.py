@@ -34,6 +34,11 @@ class PoissonSettings:
                       "dense solver, for sparse clouds, does not fit)",
                       label="Fit to Points (voxels)", min=0.0, max=4.0, advanced=True,
                       cli="--poisson-fit")
+    smooth: int = spec(1, "Taubin smoothing passes over the mesh (0: off): one pass takes the "
+                       "lattice's facet noise out of the face normals without shrinking the "
+                       "surface (bench/dense_bench.py: normal consistency at 1 M points)",
+                       label="Mesh Smoothing", min=0, max=100, advanced=True,
+                       cli="--poisson-smooth")
     device: str = spec("cpu", "Where the spectral solve runs: numpy/scipy on the CPU, torch.fft "
                        "on CUDA", choices=DEVICES, ui=False, cli="--poisson-device",
                        label="Device")
@@ -87,6 +92,7 @@ def memory(n_points: int, grid_bytes: int, settings) -> dict:
 
 def prepare(job) -> Prepared:
     from .. import poisson, sparse_poisson
+    from ..mesh import taubin_smooth
 
     t0 = time.perf_counter()
     job.progress.update("solving", 0.0)
@@ -94,9 +100,14 @@ def prepare(job) -> Prepared:
     field_fn, info = solver.prepare_field(job.points, job.normals, job.grid, job.settings,
                                           job.progress,
                                           mean_distance=job.mean_neighbour_distance)
-    post = None
-    if job.settings.poisson.trim:
-        post = poisson.trimmer(job.points, job.settings.poisson.trim_distance, job.progress)
+    ps = job.settings.poisson
+    trim = poisson.trimmer(job.points, ps.trim_distance, job.progress) if ps.trim else None
+
+    def post(mesh):
+        # smoothed before the trim, so the trim's distances are those of the final surface
+        mesh = taubin_smooth(mesh, ps.smooth, progress=job.progress, in_place=True)
+        return trim(mesh) if trim is not None else (mesh, 0)
+
     return Prepared(field=field_fn, stats=info, timings={"solve": time.perf_counter() - t0},
                     post=post)
 
