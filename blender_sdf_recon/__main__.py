@@ -30,6 +30,25 @@ def _keep_freed_memory() -> None:
 
 _keep_freed_memory()
 
+
+def _no_huge_page_advice() -> None:
+    """Ask numpy not to advise the kernel to back its large arrays with huge pages (the command
+    line only; a value the user set is kept).
+
+    numpy marks every array of 4 MB or more with ``madvise(MADV_HUGEPAGE)``; where transparent
+    huge pages are on "madvise" with "madvise" defrag (common Linux defaults), each such
+    allocation may stall in direct compaction. Measured on 1 M points (``/usr/bin/time``, two
+    fresh runs each, docs/benchmarks.md *Dense scans*): 31-32 s wall and 14 s system time with
+    the advice, 23-24 s and 5-6 s without; the cleaning and the mesh welding took 2-4x longer.
+    numpy reads the variable when it is imported, which is below.
+    """
+    import os
+
+    os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+
+
+_no_huge_page_advice()
+
 from .cli import main  # noqa: E402
 
 raise SystemExit(main())

@@ -111,3 +111,22 @@ def test_real_blender_background(shared_data, tmp_path):
                            "--resolution", "64"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert core.read_mesh(out).num_faces > 1000
+
+
+@pytest.mark.parametrize("given, expect", [(None, "0"), ("1", "1")])
+def test_the_command_line_turns_numpy_huge_page_advice_off_unless_told(given, expect):
+    # numpy's madvise(MADV_HUGEPAGE) on large arrays stalled 1 M-point runs by about 8 s on
+    # Linux's "madvise" defrag; the variable must be set before numpy is first imported
+    code = ("import os, runpy, sys\nsys.argv = ['blender_sdf_recon', '--help']\n"
+            "try:\n    runpy.run_module('blender_sdf_recon', run_name='__main__')\n"
+            "except SystemExit:\n    pass\n"
+            "try:\n    import numpy._core.multiarray as m\n"
+            "except ImportError:\n    import numpy.core.multiarray as m\n"
+            "print(os.environ.get('NUMPY_MADVISE_HUGEPAGE'), m._set_madvise_hugepage(False))")
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    if given is not None:
+        env["NUMPY_MADVISE_HUGEPAGE"] = given
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, cwd=ROOT, check=True).stdout.splitlines()[-1]
+    # _set_madvise_hugepage returns the setting it replaces: what numpy took from the variable
+    assert out == f"{expect} {expect == '1'}"

@@ -331,8 +331,10 @@ class SparsePoissonField:
         f = number[remap][f]
         keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
         stats.evaluations = len(self.blocks) * (B + 1) ** 3
-        mesh = Mesh(np.asarray(grid.origin) + grid.spacing * v[used], f[keep])
-        return mesh, stats
+        v = v[used]
+        v *= grid.spacing  # in place: fresh pages cost more than the arithmetic on this scale
+        v += np.asarray(grid.origin)
+        return Mesh(v, f[keep]), stats
 
 
 #: active blocks per (blocks along the longest side)^2 when no points are given (the panel's
