@@ -1,7 +1,7 @@
 """IM-NET on chairs and sofas: IM-AE reconstruction beside DeepSDF, IM-GAN generation beside a
 Gaussian and the training shapes, and how many generated shapes are one closed piece.
 
-    .venv/bin/python bench/imnet_bench.py            # ~40 min on 2 cores; resumable
+    .venv/bin/python bench/imnet_bench.py            # ~1.5 h on 2 cores; resumable
     .venv/bin/python bench/imnet_bench.py --quick    # 4 test shapes, 12 generated
 
 Protocol (issue 14's targets), for each family (``chair``, ``sofa``: 80 shapes, seed 0; 64

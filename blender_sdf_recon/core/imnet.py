@@ -102,8 +102,8 @@ LEAK = 0.02
 MAX_PARAMETERS = 200_000_000
 
 PRESETS = [
-    ("fast", "Fast", "Narrow encoder and decoder, several shapes per step: minutes on a CPU for "
-                     "a few dozen shapes"),
+    ("fast", "Fast", "Narrow encoder and decoder, several shapes per step: about 20 minutes on "
+                     "one CPU core for 64 shapes"),
     ("reference", "Reference", "IM-NET's published networks and recipe (a GPU job)"),
     ("custom", "Custom", "Your own values in the advanced section"),
 ]
@@ -153,7 +153,7 @@ class IMNetSettings:
     stage_epochs: str = spec("", "Epochs of each stage, comma separated; empty: Epochs "
                              "for every stage (giving Epochs or Stages alone empties it)",
                              label="Stage Epochs", advanced=True)
-    epochs: int = spec(100, "Passes over the collection in each stage (when Stage Epochs is "
+    epochs: int = spec(800, "Passes over the collection in each stage (when Stage Epochs is "
                        "empty)", min=1, max=100000, label="Epochs", advanced=True)
     shapes_per_batch: int = spec(4, "Shapes in one optimisation step (IM-NET: 1)", min=1,
                                  max=100000, label="Shapes per Step", advanced=True)
@@ -219,8 +219,10 @@ IMNET_PRESETS: dict[str, dict] = {
     # IoU 0.84 on unseen sofas where progressive 16-32-64 reached 0.69 (its coarse stages
     # still predicted "outside" everywhere when they ended); 4 shapes x 1024 points per step
     # beat 8 x 2048 (more, cheaper steps); the encoder's rate is a tenth of the decoder's
-    # (at the same rate it stalls, see encoder_lr); 100 epochs are ~4 min for 64 shapes on a
-    # quiet core
+    # (at the same rate it stalls, see encoder_lr). 800 epochs (about 20 min for 64 shapes on
+    # one core): thin parts come late, chairs' legs and backs after 400-600 passes (unseen
+    # chairs' Chamfer-L2 median x1e-3: 100 epochs 72, 200 43, 400 25, 600 9.2, 800 7.6;
+    # docs/benchmarks.md, "imnet")
     "fast": _FAST,
     # the document's networks (decoder 2048-1024-512-256-128 with the input copied into every
     # layer, encoder 32-64-128-256 channels to a 128-d feature, Adam 5e-5 with beta1 0.5, one
