@@ -149,7 +149,7 @@ def taubin_smooth(mesh: Mesh, passes: int = 1, steps: tuple[float, float] = TAUB
     are as many as its neighbours): no adjacency is built, and the memory is a few arrays of
     the face count. Positions are smoothed in float32 around their centre (the displacements
     are a fraction of an edge) and added to the float64 vertices. ``progress`` (optional) is
-    checked before every step of every coordinate, for cancel. A vertex in no face stays where
+    checked twice in every step of every coordinate, for cancel. A vertex in no face stays where
     it is. ``in_place``: move ``mesh``'s own vertices (and return it) instead of a copy's."""
     if passes <= 0 or mesh.num_faces == 0:
         return mesh
@@ -171,11 +171,15 @@ def taubin_smooth(mesh: Mesh, passes: int = 1, steps: tuple[float, float] = TAUB
         x0[:] = x
         for _ in range(passes):
             for step in steps:
-                if progress is not None:  # a step of 20 M faces is about 0.2 s
+                # checked twice a step: one coordinate's step over 20 M faces (10 M points) is
+                # about 1 s
+                if progress is not None:
                     progress.check()
                 np.take(x, a, out=s)
                 s += np.take(x, b, out=t)
                 s += np.take(x, c, out=t)
+                if progress is not None:
+                    progress.check()
                 lap = np.bincount(a, s, n)
                 lap += np.bincount(b, s, n)
                 lap += np.bincount(c, s, n)
