@@ -41,8 +41,8 @@ def test_no_pass_returns_the_mesh_and_a_vertex_in_no_face_stays():
 
 @pytest.fixture(scope="module")
 def mc_sphere():
-    """A sphere of radius 0.6 meshed by marching cubes on a 48 grid: its facets' normals carry
-    the lattice's noise."""
+    """A sphere of radius 0.6 meshed by marching cubes of its exact distance on a 48 grid (its
+    vertices lie on the sphere: the noise a solved field adds is put in by the test)."""
     n = 48
     x = np.linspace(-1, 1, n)
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")

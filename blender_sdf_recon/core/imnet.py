@@ -220,8 +220,8 @@ IMNET_PRESETS: dict[str, dict] = {
     # still predicted "outside" everywhere when they ended); 4 shapes x 1024 points per step
     # beat 8 x 2048 (more, cheaper steps); the encoder's rate is a tenth of the decoder's
     # (at the same rate it stalls, see encoder_lr). 800 epochs (about 20 min for 64 shapes on
-    # one core): thin parts come late, chairs' legs and backs after 400-600 passes (unseen
-    # chairs' Chamfer-L2 median x1e-3: 100 epochs 72, 200 43, 400 25, 600 9.2, 800 7.6;
+    # one core): thin parts come late, chairs' legs and backs after 300-600 passes (unseen
+    # chairs' Chamfer-L2 median x1e-3: 100 epochs 72, 200 43, 300 39, 400 25, 600 9.2, 800 7.6;
     # docs/benchmarks.md, "imnet")
     "fast": _FAST,
     # the document's networks (decoder 2048-1024-512-256-128 with the input copied into every
