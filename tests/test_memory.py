@@ -33,7 +33,8 @@ def test_a_job_too_big_for_the_limit_is_refused_before_it_starts():
 def test_the_estimate_grows_with_what_the_job_holds():
     g = gridmod.make_grid(shapes.sample("sphere", 100, seed=0)[0], 128, 0.1)
     s = core.ReconstructionSettings()
-    small, big = (gridmod.job_total(gridmod.estimate_job(n, g, s)) for n in (1000, 1_000_000))
+    small, big = (gridmod.job_total(gridmod.estimate_job(n, g, s)) - gridmod.SLACK_BYTES
+                  for n in (1000, 1_000_000))
     assert big > 100 * small / 10  # the points count, not only the grid
     s.method = "neural"
     neural = gridmod.estimate_job(1_000_000, g, s)

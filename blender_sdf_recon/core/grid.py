@@ -199,9 +199,17 @@ def estimate_job(n_points: int, grid: Grid, settings, points=None) -> dict[str, 
     return stages
 
 
+#: bytes any job holds beyond its stages' arrays, whatever its size: numpy advises the kernel to
+#: back arrays of 4 MB or more with 2 MB huge pages, so each live large array can be resident up
+#: to a page beyond its length (the peak of one 300 k-point Poisson job measured 145-166 MB
+#: between runs against arrays of about 145 MB)
+SLACK_BYTES = 32 * 1024**2
+
+
 def job_total(stages: dict[str, int]) -> int:
+    """The job's peak: the points, its largest other stage and :data:`SLACK_BYTES`."""
     others = [v for k, v in stages.items() if k != "points"]
-    return stages.get("points", 0) + (max(others) if others else 0)
+    return stages.get("points", 0) + (max(others) if others else 0) + SLACK_BYTES
 
 
 def check_job(n_points: int, grid: Grid, settings, points=None) -> int:
