@@ -385,3 +385,22 @@ def test_the_point_cells_find_exactly_the_points_of_a_box():
     owned = [cells.among(np.array(b) * 4, np.array(b) * 4 + 3)
              for b in np.ndindex(2, 2, 1)]
     assert np.array_equal(np.sort(np.concatenate(owned)), np.arange(len(u)))
+
+
+def test_the_fit_narrows_where_the_grid_is_coarser_than_the_spacing_calls_for():
+    """The fit's width is in voxels of the grid the points' spacing calls for: the automatic
+    resolution's grid keeps the setting, a coarser one (10 M points, where the automatic
+    resolution stops at 2,048) narrows it in proportion, a finer one keeps it."""
+    p, _ = shapes.sample("sphere", 200_000, seed=0)
+    areas = poisson.point_areas(p)
+    typical = float(np.median(np.sqrt(areas / np.pi)))
+    s = core.ReconstructionSettings(method="poisson", max_memory_gb=64)
+    res = gridmod.auto_resolution(p, len(p), s, typical)
+    assert 256 < res < 2048  # not at a bound: the spacing chose it
+    auto = gridmod.make_grid(p, res, s.padding).spacing
+    assert sp.fit_width(0.75, areas, auto) == 0.75
+    assert sp.fit_width(0.75, areas, auto / 2) == 0.75
+    called_for = typical / gridmod.AUTO_VOXELS_PER_SPACING
+    assert sp.fit_width(0.75, areas, 2 * called_for) == pytest.approx(0.375)
+    assert sp.fit_width(0.75, areas, 1.5 * called_for) == pytest.approx(0.5)
+    assert sp.fit_width(0.0, areas, 2 * called_for) == 0.0

@@ -461,7 +461,7 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
     mult = local_multiplier(n, h, ratio, sigma)
     interp = _interp_matrix(B, ratio)
     kc = B // ratio + 4
-    fit = float(ps.fit)
+    fit = fit_width(float(ps.fit), areas, h)
     if fit > 0:  # each point's value and gradient, for the fit's residuals
         point_values = np.zeros(len(points))
         point_grads = np.zeros(len(points))
@@ -551,6 +551,24 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
                         "seconds_blocks": round(time.perf_counter() - t_loop - seconds_fit, 3),
                         "seconds": round(time.perf_counter() - t_start, 3)}}
     return SparsePoissonField(grid, blocks, B, coeffs, ratio, iso, scale, info), info
+
+
+def fit_width(fit: float, areas, h: float) -> float:
+    """The fit's Gaussian width in voxels: ``fit`` (the setting) on the grid the points'
+    spacing calls for (:data:`.grid.AUTO_VOXELS_PER_SPACING` voxels a typical spacing, the
+    spacing from the points' areas, pi r^2 with r the mean distance to 8 neighbours, as
+    cleaning measures it), narrowed in proportion where the grid is coarser than that: the
+    automatic resolution stops at 2,048 cells, so 10 M bunny points get a voxel of about 1
+    spacing instead of 1/1.4. There, 0.75 voxels averaged each residual over more points than
+    it does at 1 M and smoothed away the detail they carry: 0.5 voxels raised normal
+    consistency from 0.99706 to 0.99713 and lowered Chamfer by 1 % (scratch runs, the dense
+    bench's 10 M cloud). A finer grid than that keeps ``fit``."""
+    from .grid import AUTO_VOXELS_PER_SPACING
+
+    if not fit > 0 or not len(areas):
+        return fit
+    typical = math.sqrt(float(np.median(areas)) / math.pi)
+    return fit * min(1.0, typical / (AUTO_VOXELS_PER_SPACING * h))
 
 
 def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: float,

@@ -31,7 +31,10 @@ class PoissonSettings:
     fit: float = spec(0.75, "Pull the surface onto the points: the sparse solver (dense "
                       "scans) averages each point's distance to the solved surface over this "
                       "many voxels and moves the surface by it, at most 0.2 voxels (0: off; the "
-                      "dense solver, for sparse clouds, does not fit)",
+                      "dense solver, for sparse clouds, does not fit). The voxels are those "
+                      "of the grid the points' spacing calls for: on a coarser grid (10 M "
+                      "points, where the automatic resolution stops at 2,048) the width "
+                      "narrows in proportion",
                       label="Fit to Points (voxels)", min=0.0, max=4.0, advanced=True,
                       cli="--poisson-fit")
     smooth: int = spec(1, "Taubin smoothing passes over the mesh (0: off): one pass takes the "
