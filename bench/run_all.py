@@ -275,7 +275,13 @@ def main():
     results: dict = {}
     sections = {}
     if not want & {"fast_vs_reference", "neural_reference"}:
-        results = json.loads((out_dir / "run_all.json").read_text())
+        saved = out_dir / "run_all.json"
+        if saved.exists():
+            results = json.loads(saved.read_text())
+        elif "speed" in want:  # its re-mesh needs the last run's fast decoder
+            sys.exit(f"--only speed re-meshes the fast decoder of the last whole run, and "
+                     f"{saved} is missing: run bench/run_all.py without --only first (or "
+                     "--only fast_vs_reference speed).")
     else:
         sections["fast_vs_reference"] = (
         "### Neural: `reference` vs `fast` (grid 128, seed 0)\n\nEach run is a whole `python "
