@@ -199,10 +199,11 @@ def estimate_job(n_points: int, grid: Grid, settings, points=None) -> dict[str, 
     return stages
 
 
-#: bytes any job holds beyond its stages' arrays, whatever its size: numpy advises the kernel to
-#: back arrays of 4 MB or more with 2 MB huge pages, so each live large array can be resident up
-#: to a page beyond its length (the peak of one 300 k-point Poisson job measured 145-166 MB
-#: between runs against arrays of about 145 MB)
+#: bytes any job may hold beyond its stages' arrays, whatever its size: the peak of one
+#: 300 k-point Poisson job (cleaning's stage) measured 145-166 MB from process to process, a
+#: spread that does not grow with the points (cleaning alone 141.6 MB in three runs). numpy's
+#: huge-page advice is the likely cause (it backs arrays of 4 MB or more with 2 MB pages; one
+#: pair of runs measured 162 MB with it and 145 MB without), not a proven one
 SLACK_BYTES = 32 * 1024**2
 
 

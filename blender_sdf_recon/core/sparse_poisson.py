@@ -561,7 +561,7 @@ def fit_width(fit: float, areas, h: float) -> float:
     automatic resolution stops at 2,048 cells, so 10 M bunny points get a voxel of about 1
     spacing instead of 1/1.4. There, 0.75 voxels averaged each residual over more points than
     it does at 1 M and smoothed away the detail they carry: 0.5 voxels raised normal
-    consistency from 0.99706 to 0.99713 and lowered Chamfer by 1 % (scratch runs, the dense
+    consistency from 0.99706 to 0.99713 and lowered Chamfer by about 1 % (scratch runs, the dense
     bench's 10 M cloud). A finer grid than that keeps ``fit``."""
     from .grid import AUTO_VOXELS_PER_SPACING
 
