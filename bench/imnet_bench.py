@@ -14,22 +14,27 @@ train, 16 test):
    128^3 in the unit-sphere frame, scored against the exact test mesh with 30,000 samples per
    surface: Chamfer-L2 x 1e-3 (mean of both directions' mean squared distance) mean and
    median, and normal consistency.
-2. IM-GAN (fast preset) on the IM-AE's training features; 3 x 16 = 48 shapes generated (seed
-   0, meshed at 64^3), against the test split: COV and MMD (Chamfer-L2; also 1-NNA) over
-   2,048 surface points per shape; beside 48 shapes decoded from features drawn from a
-   Gaussian fitted to the training features, and the 64 training meshes themselves (the
-   memorisation ceiling).
+2. IM-GAN (fast preset) on the IM-AE's training features; 3 x 16 = 48 shapes generated (each
+   of seeds 0, 1, 2; meshed at 64^3), against the test split: COV and MMD (Chamfer-L2; also
+   1-NNA) over 2,048 surface points per shape, the mean of the seeds and their range (one
+   seed's COV on 16 test shapes moves in steps of 6.25 %, and seeds differ by several steps);
+   beside 48 shapes decoded from features drawn from a Gaussian fitted to the training
+   features (same seeds), the 64 training features decoded (what a generator that reproduced
+   its training set exactly would give through this decoder), and the 64 training meshes
+   themselves (the memorisation ceiling).
 3. Of the generated shapes, how many are a single closed component (after the usual speck
    removal, 0.5 % of the area).
 
 Progressive against straight-to-64^3 training at equal wall time is bench/imnet_ablation.py.
-Results are cached in out/bench/imnet/results.json; the tables go to docs/benchmarks.md
-(section ``imnet``).
+Results are cached in out/bench/imnet/results.json (each family's own keys; the two families
+may run at once in two processes, ``--families chair`` and ``--families sofa``); the tables go
+to docs/benchmarks.md (section ``imnet``).
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import sys
 import time
@@ -52,6 +57,7 @@ from blender_sdf_recon.core.errors import NoSurfaceError  # noqa: E402
 from blender_sdf_recon.core.mesh import sample_surface  # noqa: E402
 
 FAMILIES = ("chair", "sofa")
+GEN_SEEDS = (0, 1, 2)
 
 
 def mesh_or_none(model, space, code, resolution, **kw):
@@ -127,7 +133,16 @@ def main() -> None:
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
 
     def save():
-        results_path.write_text(json.dumps(results, indent=1, default=float))
+        # another process may run the other family: merge this one's families under a lock
+        with open(out / "results.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            merged = (json.loads(results_path.read_text()) if results_path.is_file()
+                      else {})
+            merged.update({f: results[f] for f in ns.families if f in results})
+            tmp = results_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(merged, indent=1, default=float))
+            tmp.replace(results_path)
+            results.update(merged)
 
     im_model, sdf_model = spaces.get("imnet"), spaces.get("deepsdf")
     for family in ns.families:
@@ -190,50 +205,69 @@ def main() -> None:
                                    "wasserstein": ae.gan_history["wasserstein"][-1]}
             save()
         _, gan = spaces.load(gan_path)
-        if "generation" not in fam or fam["generation"].get("count") != count:
-            sets = {"IM-GAN": gan.generate(count, seed=0),
-                    "Gaussian": imnet.gaussian_features(gan.codes, count, seed=0)}
-            meshes = {}
-            pieces = {}
-            for label, codes in sets.items():
-                meshes[label] = []
-                rows = []
+        seeds = list(GEN_SEEDS[:1] if ns.quick else GEN_SEEDS)
+        if "generation" not in fam or fam["generation"].get("count") != count or \
+                fam["generation"].get("seeds") != seeds:
+            sets = {}
+            for seed in seeds:
+                sets[("IM-GAN", seed)] = gan.generate(count, seed=seed)
+                sets[("Gaussian", seed)] = imnet.gaussian_features(gan.codes, count, seed=seed)
+            sets[("training features, decoded", None)] = gan.codes
+            reference = [coll.mesh(n) for n in coll.test]
+            gen = {"count": count, "seeds": seeds, "sets": {}}
+            for (label, seed), codes in sets.items():
+                meshes, rows = [], []
                 for code in codes:
                     raw = mesh_or_none(im_model, gan, code, ns.gen_resolution, min_piece=0.0)
                     if raw is None:
-                        rows.append({"components": 0, "closed": False, "empty": True,
-                                     "raw_components": 0})
+                        rows.append({"components": 0, "closed": False, "raw_components": 0})
                         continue
                     mesh, _ = raw.drop_small_pieces(spaces.MIN_PIECE)
-                    meshes[label].append(mesh)
+                    meshes.append(mesh)
                     rows.append({"components": mesh.component_count(),
-                                 "closed": mesh.is_closed(), "empty": mesh.num_faces == 0,
+                                 "closed": mesh.is_closed(),
                                  "raw_components": raw.component_count()})
-                pieces[label] = rows
-            meshes["training shapes"] = [coll.mesh(n) for n in coll.train]
-            reference = [coll.mesh(n) for n in coll.test]
-            gen = {"count": count, "sets": {}}
-            for label, items in meshes.items():
-                usable = [m for m in items if m.num_faces > 0]
-                shapes = len(pieces[label]) if label in pieces else len(items)
-                r = (setmetrics.evaluate_sets(usable, reference, samples=2048, seed=0) if usable
-                     else dict.fromkeys(setmetrics.SET_METRIC_KEYS))
-                gen["sets"][label] = {k: r[k] for k in setmetrics.SET_METRIC_KEYS} | {
-                    "shapes": shapes, "empty": shapes - len(usable)}
-                if label in pieces:
-                    rows = pieces[label]
-                    gen["sets"][label]["single_closed"] = sum(
-                        x["components"] == 1 and x["closed"] for x in rows)
-                    gen["sets"][label]["single_closed_raw"] = sum(
-                        x["raw_components"] == 1 and x["closed"] for x in rows)
-                print(family, label, gen["sets"][label], flush=True)
+                gen["sets"].setdefault(label, {})[str(seed)] = evaluate_set(
+                    meshes, reference, len(codes)) | {
+                    "single_closed": sum(x["components"] == 1 and x["closed"] for x in rows),
+                    "single_closed_raw": sum(x["raw_components"] == 1 and x["closed"]
+                                             for x in rows)}
+                print(family, label, seed, gen["sets"][label][str(seed)], flush=True)
+            gen["sets"]["training shapes"] = {"None": evaluate_set(
+                [coll.mesh(n) for n in coll.train], reference, len(coll.train))}
             fam["generation"] = gen
             save()
     report(results, ns)
 
 
+def evaluate_set(meshes, reference, shapes: int) -> dict:
+    """COV / MMD / 1-NNA of the non-empty ``meshes`` against ``reference``."""
+    usable = [m for m in meshes if m.num_faces > 0]
+    r = (setmetrics.evaluate_sets(usable, reference, samples=2048, seed=0) if usable
+         else dict.fromkeys(setmetrics.SET_METRIC_KEYS))
+    return {k: r[k] for k in setmetrics.SET_METRIC_KEYS} | {"shapes": shapes,
+                                                            "empty": shapes - len(usable)}
+
+
 def _fmt(v, d=3):
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{d}f}"
+
+
+def _set_cells(runs: list[dict]) -> list[str]:
+    """Table cells of one set over its seeds: a metric's mean and, with several seeds, its
+    range."""
+    def cell(key, factor, d):
+        v = [factor * r[key] for r in runs if r[key] is not None]
+        if not v:
+            return "-"
+        text = _fmt(float(np.mean(v)), d)
+        return text if len(v) == 1 else f"{text} ({_fmt(min(v), d)}-{_fmt(max(v), d)})"
+
+    shapes = sum(r["shapes"] for r in runs)
+    closed = [r.get("single_closed") for r in runs]
+    return [str(runs[0]["shapes"]), str(len(runs)), str(sum(r.get("empty", 0) for r in runs)),
+            cell("cov_l2", 100, 1), cell("mmd_l2", 1e3, 3), cell("one_nna_l2", 100, 1),
+            "-" if None in closed else f"{sum(closed)}/{shapes}"]
 
 
 def report(results: dict, ns) -> None:
@@ -255,15 +289,8 @@ def report(results: dict, ns) -> None:
                            str(int(np.isnan(cd).sum()))])
         gen = fam.get("generation")
         if gen:
-            for label, r in gen["sets"].items():
-                closed = r.get("single_closed")
-                def scaled(key, factor, r=r):
-                    return None if r[key] is None else factor * r[key]
-
-                rows_g.append([family, label, str(r["shapes"]), str(r.get("empty", 0)),
-                               _fmt(scaled("cov_l2", 100), 1), _fmt(scaled("mmd_l2", 1e3), 3),
-                               _fmt(scaled("one_nna_l2", 100), 1),
-                               "-" if closed is None else f"{closed}/{r['shapes']}"])
+            for label, by_seed in gen["sets"].items():
+                rows_g.append([family, label] + _set_cells(list(by_seed.values())))
         res = fam.get("residuals")
         if res:
             rows_p.append([family, _fmt(max(res["test"]), 4), _fmt(float(np.mean(res["test"])), 4),
@@ -281,11 +308,13 @@ def report(results: dict, ns) -> None:
           + table(["family", "space", "shapes", "Chamfer-L2 mean", "median",
                    "normal consistency", "empty"], rows_r)
           + "\n\nGeneration against the test split (meshes at 64^3, 2,048 points per shape; "
-          "COV and 1-NNA in "
-          "%, MMD Chamfer-L2 x 1e-3; single closed = one closed component after dropping "
-          "specks under 0.5 % of the area):\n\n"
-          + table(["family", "set", "shapes", "empty", "COV", "MMD", "1-NNA", "single closed"],
-                  rows_g)
+          "COV and 1-NNA in %, MMD Chamfer-L2 x 1e-3; IM-GAN and Gaussian: the mean over "
+          "generation seeds 0, 1, 2 and their range; single closed = one closed component "
+          "after dropping specks under 0.5 % of the area, over all seeds; 'training features, "
+          "decoded' is what a generator that reproduced its training set exactly would give "
+          "through this decoder):\n\n"
+          + table(["family", "set", "shapes", "seeds", "empty", "COV", "MMD", "1-NNA",
+                   "single closed"], rows_g)
           + "\n\nThe Prior method's fit residual with an IM-AE space (first-order distance "
           "|f - 0.5| / |grad f| at 2,000 points with normals, unit-sphere units, 200 refinement "
           "steps): unseen shapes of the family (8) against other shapes:\n\n"
