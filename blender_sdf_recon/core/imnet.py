@@ -295,8 +295,8 @@ GAN_PRESETS = {
     # 30,000 0.83 / 0.255; chair 15,000 0.76 / 0.334, 30,000 0.80 / 0.326; width 512 or lr 3e-4
     # at 6,000-10,000 no better. 15,000 iterations: about 4.5 min on one core. Re-checked on
     # the 800-epoch sofa space, on meshes, against 16 fresh validation sofas (a collection of
-    # seed 1, not the test split), mean of generation seeds 0-4: 15,000 iterations COV 88.7 %,
-    # MMD-CD 1.804e-3; 30,000 86.3 %, 1.803e-3; the Gaussian 86.3 %, 1.892e-3
+    # seed 1, not the test split), mean of generation seeds 0-4: 15,000 iterations COV 88.8 %,
+    # MMD-CD 1.804e-3; 30,000 86.2 %, 1.803e-3; the Gaussian 86.2 %, 1.892e-3
     "fast": _GAN_FAST,
     # the document's table: 128 -> 2048 -> 2048 -> 128 and 128 -> 2048 -> 2048 -> 1, Adam lr
     # 5e-5, betas (0.5, 0.999), eps 1e-8, batch 50; WGAN-GP's own lambda 10 and 5 critic steps;
