@@ -216,28 +216,31 @@ def main() -> None:
             reference = [coll.mesh(n) for n in coll.test]
             gen = {"count": count, "seeds": seeds, "sets": {}}
             for (label, seed), codes in sets.items():
-                meshes, rows = [], []
-                for code in codes:
-                    raw = mesh_or_none(im_model, gan, code, ns.gen_resolution, min_piece=0.0)
-                    if raw is None:
-                        rows.append({"components": 0, "closed": False, "raw_components": 0})
-                        continue
-                    mesh, _ = raw.drop_small_pieces(spaces.MIN_PIECE)
-                    meshes.append(mesh)
-                    rows.append({"components": mesh.component_count(),
-                                 "closed": mesh.is_closed(),
-                                 "raw_components": raw.component_count()})
-                gen["sets"].setdefault(label, {})[str(seed)] = evaluate_set(
-                    meshes, reference, len(codes)) | {
-                    "single_closed": sum(x["components"] == 1 and x["closed"] for x in rows),
-                    "single_closed_raw": sum(x["raw_components"] == 1 and x["closed"]
-                                             for x in rows)}
+                gen["sets"].setdefault(label, {})[str(seed)] = score_codes(
+                    im_model, gan, codes, reference, ns.gen_resolution)
                 print(family, label, seed, gen["sets"][label][str(seed)], flush=True)
             gen["sets"]["training shapes"] = {"None": evaluate_set(
                 [coll.mesh(n) for n in coll.train], reference, len(coll.train))}
             fam["generation"] = gen
             save()
     report(results, ns)
+
+
+def score_codes(model, space, codes, reference, resolution: int) -> dict:
+    """:func:`evaluate_set` of the codes' meshes (at ``resolution``, specks under
+    :data:`.spaces.MIN_PIECE` of the area dropped) and how many are one closed piece, after
+    and before the specks go (``single_closed``, ``single_closed_raw``)."""
+    meshes, single, single_raw = [], 0, 0
+    for code in codes:
+        raw = mesh_or_none(model, space, code, resolution, min_piece=0.0)
+        if raw is None:
+            continue
+        mesh, _ = raw.drop_small_pieces(spaces.MIN_PIECE)
+        meshes.append(mesh)
+        single += int(mesh.component_count() == 1 and mesh.is_closed())
+        single_raw += int(raw.component_count() == 1 and mesh.is_closed())
+    return evaluate_set(meshes, reference, len(codes)) | {"single_closed": single,
+                                                          "single_closed_raw": single_raw}
 
 
 def evaluate_set(meshes, reference, shapes: int) -> dict:

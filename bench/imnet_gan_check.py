@@ -9,9 +9,10 @@ Each SPACE is an IM-AE space file with a generator (``space train-gan``); the fi
 training features also give the Gaussian (fitted to them, as imnet_bench.py does) and the
 "training features, decoded" row. 48 shapes per seed, meshed at 64^3, 2,048 surface points per
 shape, Chamfer-L2 (x 1e-3). The validation collection (16 shapes of seed 1 by default) is made
-once in out/bench/imnet/val_<family>. Used to choose the fast GAN preset's iterations
+once in out/bench/imnet/val_<family>_<seed>. Used to choose the fast GAN preset's iterations
 (imnet.GAN_PRESETS); about 50 s per set of 48 sofas on one core. Run two at once with
-OMP_NUM_THREADS=1 each: torch's default threads on 2 shared cores made meshing 4x slower.
+OMP_NUM_THREADS=1 each: torch's default threads on 2 shared cores made meshing about 3.5x
+slower (173 s against 49 s per set of 48 sofas).
 """
 
 from __future__ import annotations
@@ -24,23 +25,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, table  # noqa: E402
-from imnet_bench import mesh_or_none  # noqa: E402
+from imnet_bench import score_codes  # noqa: E402
 
-from blender_sdf_recon.core import collection, imnet, setmetrics, spaces  # noqa: E402
+from blender_sdf_recon.core import collection, imnet, spaces  # noqa: E402
 
 
 def set_scores(model, space, codes, reference, resolution: int) -> dict:
-    meshes, single = [], 0
-    for code in codes:
-        raw = mesh_or_none(model, space, code, resolution, min_piece=0.0)
-        if raw is None or raw.num_faces == 0:
-            continue
-        mesh, _ = raw.drop_small_pieces(spaces.MIN_PIECE)
-        meshes.append(mesh)
-        single += int(mesh.component_count() == 1 and mesh.is_closed())
-    r = setmetrics.evaluate_sets(meshes, reference, samples=2048, seed=0)
+    r = score_codes(model, space, codes, reference, resolution)
     return {"cov": 100 * r["cov_l2"], "mmd": 1e3 * r["mmd_l2"], "nna": 100 * r["one_nna_l2"],
-            "single": single, "shapes": len(codes)}
+            "single": r["single_closed"], "shapes": r["shapes"]}
 
 
 def main() -> None:

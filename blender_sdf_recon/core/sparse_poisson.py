@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from .grid import Grid
+from .grid import AUTO_VOXELS_PER_SPACING, Grid
 from .mesh import Mesh
 from .progress import ensure
 
@@ -563,8 +563,6 @@ def fit_width(fit: float, areas, h: float) -> float:
     it does at 1 M and smoothed away the detail they carry: 0.5 voxels raised normal
     consistency from 0.99706 to 0.99713 and lowered Chamfer by about 1 % (scratch runs, the dense
     bench's 10 M cloud). A finer grid than that keeps ``fit``."""
-    from .grid import AUTO_VOXELS_PER_SPACING
-
     if not fit > 0 or not len(areas):
         return fit
     typical = math.sqrt(float(np.median(areas)) / math.pi)
