@@ -38,6 +38,7 @@ import fcntl
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -87,18 +88,57 @@ def collection_for(family: str, out: Path):
     return collection.load(d)
 
 
+def ae_settings(s) -> dict:
+    """The settings that decide an IM-AE space (not where or on how many threads it ran)."""
+    return {k: v for k, v in asdict(s).items() if k not in ("threads", "device")}
+
+
+def voxel_pieces(coll, names) -> dict:
+    """How many of the shapes' own 64^3 training voxels are one piece: 6- and 26-connected
+    components of the occupied voxels, and the volume marched at 0.5 (padded, so closed) as one
+    closed component: what the decoder is trained to reproduce."""
+    from scipy import ndimage
+    from skimage import measure
+
+    from blender_sdf_recon.core.mesh import Mesh
+
+    by = imnet.voxel_samples(coll, names, (16, 32, 64))
+    six = twenty_six = marched = 0
+    for n in names:
+        v = by[n].volume
+        six += int(ndimage.label(v)[1] == 1)
+        twenty_six += int(ndimage.label(v, structure=np.ones((3, 3, 3)))[1] == 1)
+        verts, faces, _, _ = measure.marching_cubes(np.pad(v.astype(np.float32), 1), 0.5)
+        m = Mesh(verts, faces)
+        marched += int(m.component_count() == 1 and m.is_closed())
+    return {"shapes": len(names), "six_connected": six, "twenty_six_connected": twenty_six,
+            "marched_single_closed": marched}
+
+
 def train_ae(coll, path: Path, results: dict, key: str):
-    if path.is_file() and key in results:
+    """The family's IM-AE space of the fast preset: the cached one while its settings are the
+    preset's, else trained afresh, dropping every result made with the old one."""
+    s = imnet.imnet_preset("fast")
+    cached = results.get(key, {})
+    if path.is_file() and cached.get("settings") == ae_settings(s):
         return spaces.load(path)[1]
+    if key in results:
+        print(f"{path.name}: settings differ from the fast preset's; training afresh",
+              flush=True)
+    recon = results.get("reconstruction", {})
+    for k in [k for k in recon if k.endswith("/imae")]:
+        del recon[k]
+    for k in ("residuals", "gan_training", "generation"):
+        results.pop(k, None)
     t0 = time.perf_counter()
     by = imnet.voxel_samples(coll, list(coll.train), (16, 32, 64))
     t_vox = time.perf_counter() - t0
-    s = imnet.imnet_preset("fast")
     space = imnet.train_space([by[n] for n in coll.train], list(coll.train), s)
     space.save(path)
     results[key] = {"voxel_seconds": t_vox, "train_seconds": space.history["seconds"],
                     "final_loss": space.history["epoch_loss"][-1],
-                    "stage_start_loss": space.history["stage_start_loss"]}
+                    "stage_start_loss": space.history["stage_start_loss"],
+                    "settings": ae_settings(s)}
     return space
 
 
@@ -150,6 +190,9 @@ def main() -> None:
         fam = results.setdefault(family, {})
         ae = train_ae(coll, out / f"{family}_imae.safetensors", fam, "imae_training")
         save()
+        if "voxel_pieces" not in fam:
+            fam["voxel_pieces"] = voxel_pieces(coll, list(coll.train) + list(coll.test))
+            save()
         dsdf_path = (ROOT / "out" / "bench" / "space" / "sofa_fast.safetensors"
                      if family == "sofa" else out / f"{family}_deepsdf.safetensors")
         dsdf = train_deepsdf(coll, dsdf_path, fam, "deepsdf_training")
@@ -274,7 +317,7 @@ def _set_cells(runs: list[dict]) -> list[str]:
 
 
 def report(results: dict, ns) -> None:
-    rows_r, rows_g, rows_t, rows_p = [], [], [], []
+    rows_r, rows_g, rows_t, rows_p, rows_v = [], [], [], [], []
     for family in FAMILIES:
         fam = results.get(family)
         if not fam:
@@ -299,6 +342,11 @@ def report(results: dict, ns) -> None:
             rows_p.append([family, _fmt(max(res["test"]), 4), _fmt(float(np.mean(res["test"])), 4),
                            _fmt(res["sphere"], 4), _fmt(res["torus"], 4),
                            _fmt(res["thin_figure"], 4)])
+        v = fam.get("voxel_pieces")
+        if v:
+            rows_v.append([family, str(v["shapes"])] + [
+                f"{v[k]}/{v['shapes']}" for k in ("six_connected", "twenty_six_connected",
+                                                   "marched_single_closed")])
         t = fam.get("imae_training", {})
         g = fam.get("gan_training", {})
         rows_t.append([family, _fmt(t.get("voxel_seconds"), 0), _fmt(t.get("train_seconds"), 0),
@@ -318,6 +366,12 @@ def report(results: dict, ns) -> None:
           "through this decoder):\n\n"
           + table(["family", "set", "shapes", "seeds", "empty", "COV", "MMD", "1-NNA",
                    "single closed"], rows_g)
+          + "\n\nThe training data's own pieces: each shape's 64^3 voxels (train and test "
+          "split), one piece as 6- and 26-connected voxels, and marched at 0.5 as one closed "
+          "component (voxels that enclose a cavity march into an outer and an inner surface, "
+          "two components):\n\n"
+          + table(["family", "shapes", "6-connected one piece", "26-connected one piece",
+                   "marched, single closed"], rows_v)
           + "\n\nThe Prior method's fit residual with an IM-AE space (first-order distance "
           "|f - 0.5| / |grad f| at 2,000 points with normals, unit-sphere units, 200 refinement "
           "steps): unseen shapes of the family (8) against other shapes:\n\n"

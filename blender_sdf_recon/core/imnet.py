@@ -102,8 +102,8 @@ LEAK = 0.02
 MAX_PARAMETERS = 200_000_000
 
 PRESETS = [
-    ("fast", "Fast", "Narrow encoder and decoder, several shapes per step: about 20 minutes on "
-                     "one CPU core for 64 shapes"),
+    ("fast", "Fast", "Narrow encoder and decoder, several shapes per step: about 30-40 minutes "
+                     "on one CPU core for 64 shapes"),
     ("reference", "Reference", "IM-NET's published networks and recipe (a GPU job)"),
     ("custom", "Custom", "Your own values in the advanced section"),
 ]
@@ -132,7 +132,7 @@ class IMNetSettings:
                        choices=PRESETS, label="Preset")
     latent_dim: int = spec(128, "Numbers in a shape's feature vector (the encoder's output)",
                            min=1, max=4096, label="Feature Size", advanced=True)
-    width: int = spec(256, "Width of the decoder's first hidden layer; each next one has half, "
+    width: int = spec(512, "Width of the decoder's first hidden layer; each next one has half, "
                       "down to Min Width (IM-NET: 2048)", min=8, max=8192, label="Width",
                       advanced=True)
     min_width: int = spec(32, "Narrowest hidden layer of the decoder", min=4, max=8192,
@@ -219,10 +219,12 @@ IMNET_PRESETS: dict[str, dict] = {
     # IoU 0.84 on unseen sofas where progressive 16-32-64 reached 0.69 (its coarse stages
     # still predicted "outside" everywhere when they ended); 4 shapes x 1024 points per step
     # beat 8 x 2048 (more, cheaper steps); the encoder's rate is a tenth of the decoder's
-    # (at the same rate it stalls, see encoder_lr). 800 epochs (about 20 min for 64 shapes on
-    # one core): thin parts come late, chairs' legs and backs after 300-600 passes (unseen
-    # chairs' Chamfer-L2 median x1e-3: 100 epochs 72, 200 43, 300 39, 400 25, 600 9.2, 800 7.6;
-    # docs/benchmarks.md, "imnet")
+    # (at the same rate it stalls, see encoder_lr). 800 epochs: thin parts come late, chairs'
+    # legs and backs after 300-600 passes (unseen chairs' Chamfer-L2 median x1e-3 at width 256:
+    # 100 epochs 72, 200 43, 300 39, 400 25, 600 9.2, 800 7.6). Width 512 (it was 256): on 6
+    # unseen chairs 22.3 at 300 epochs (256: 38.5), 4.8 at 800 (256: 7.6); in bench/
+    # imnet_bench.py unseen chairs' mean 4.9 (256: 7.0), sofas 0.35 (0.37), for 1.6-2.1x the
+    # training time (sofas 1,766 s against 1,117 s on one core; docs/benchmarks.md, "imnet")
     "fast": _FAST,
     # the document's networks (decoder 2048-1024-512-256-128 with the input copied into every
     # layer, encoder 32-64-128-256 channels to a 128-d feature, Adam 5e-5 with beta1 0.5, one
@@ -294,9 +296,12 @@ GAN_PRESETS = {
     # chair 0.84 / 0.344): sofa 2,000 0.69 / 0.352, 6,000 0.83 / 0.284, 15,000 0.91 / 0.263,
     # 30,000 0.83 / 0.255; chair 15,000 0.76 / 0.334, 30,000 0.80 / 0.326; width 512 or lr 3e-4
     # at 6,000-10,000 no better. 15,000 iterations: about 4.5 min on one core. Re-checked on
-    # the 800-epoch sofa space, on meshes, against 16 fresh validation sofas (a collection of
-    # seed 1, not the test split), mean of generation seeds 0-4: 15,000 iterations COV 88.8 %,
-    # MMD-CD 1.804e-3; 30,000 86.2 %, 1.803e-3; the Gaussian 86.2 %, 1.892e-3
+    # the 800-epoch, 256-wide sofa space, on meshes, against 16 fresh validation sofas (a
+    # collection of seed 1, not the test split), mean of generation seeds 0-4: 15,000
+    # iterations COV 88.8 %, MMD-CD 1.804e-3; 30,000 86.2 %, 1.803e-3; the Gaussian 86.2 %,
+    # 1.892e-3. On the 512-wide sofa space (the IM-AE preset since): 7,500 70.0 %, 1.806;
+    # 15,000 67.5 %, 1.850; 30,000 81.2 %, 1.867; the Gaussian 80.0 %, 1.834: no count wins
+    # on both, 15,000 kept
     "fast": _GAN_FAST,
     # the document's table: 128 -> 2048 -> 2048 -> 128 and 128 -> 2048 -> 2048 -> 1, Adam lr
     # 5e-5, betas (0.5, 0.999), eps 1e-8, batch 50; WGAN-GP's own lambda 10 and 5 critic steps;
