@@ -42,6 +42,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
+from skimage import measure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, table, update_doc  # noqa: E402
@@ -55,7 +57,7 @@ from blender_sdf_recon.core import (  # noqa: E402
     spaces,
 )
 from blender_sdf_recon.core.errors import NoSurfaceError  # noqa: E402
-from blender_sdf_recon.core.mesh import sample_surface  # noqa: E402
+from blender_sdf_recon.core.mesh import Mesh, sample_surface  # noqa: E402
 
 FAMILIES = ("chair", "sofa")
 GEN_SEEDS = (0, 1, 2)
@@ -97,11 +99,6 @@ def voxel_pieces(coll, names) -> dict:
     """How many of the shapes' own 64^3 training voxels are one piece: 6- and 26-connected
     components of the occupied voxels, and the volume marched at 0.5 (padded, so closed) as one
     closed component: what the decoder is trained to reproduce."""
-    from scipy import ndimage
-    from skimage import measure
-
-    from blender_sdf_recon.core.mesh import Mesh
-
     by = imnet.voxel_samples(coll, names, (16, 32, 64))
     six = twenty_six = marched = 0
     for n in names:

@@ -60,6 +60,21 @@ def space(data):
                                               width=128, min_width=32))
 
 
+def test_fast_preset_networks_train_save_and_load(data, tmp_path):
+    """The shipped fast preset as it is (its 512-wide decoder, every other default) trains a
+    step, passes the model file's checks on save and load, and decodes the same after."""
+    vox, names = data
+    s = imnet.imnet_preset("fast", epochs=1, threads=1)
+    assert s.widths() == [512, 256, 128, 64]
+    sp = imnet.train_space(vox, names, s)
+    assert np.isfinite(sp.history["epoch_loss"]).all()
+    _, back = spaces.load(sp.save(tmp_path / "fast.safetensors"))
+    assert back.settings.width == 512 and back.settings.preset == "fast"
+    pts = np.random.default_rng(0).uniform(-1, 1, (256, 3)).astype(np.float32)
+    np.testing.assert_allclose(back.occupancy(back.codes[0], pts),
+                               sp.occupancy(sp.codes[0], pts), atol=1e-6)
+
+
 # --------------------------------------------------------------------------------------------
 # loss and sampling
 
