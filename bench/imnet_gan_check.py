@@ -9,8 +9,15 @@ Each SPACE is an IM-AE space file with a generator (``space train-gan``); the fi
 training features also give the Gaussian (fitted to them, as imnet_bench.py does) and the
 "training features, decoded" row. 48 shapes per seed, meshed at 64^3, 2,048 surface points per
 shape, Chamfer-L2 (x 1e-3). The validation collection (16 shapes of seed 1 by default) is made
-once in out/bench/imnet/val_<family>_<seed>. Used to choose the fast GAN preset's iterations
-(imnet.GAN_PRESETS); about 50 s per set of 48 sofas on one core. Run two at once with
+once in out/bench/imnet/val_<family>_<seed>_<count>; the table and every seed's scores are
+written beside it as gan_check.json. Used to choose the fast GAN preset's iterations
+(imnet.GAN_PRESETS; seed 1, 16 shapes) and, with a collection no choice was made on, to compare
+the generators on more reference shapes than the bench's 16 test shapes:
+
+    .venv/bin/python bench/imnet_gan_check.py chair out/bench/imnet/chair_imgan.safetensors \
+        --seeds 3 --count 192 --val-seed 2 --val-count 64
+
+About 50 s per set of 48 sofas on one core. Run two at once with
 OMP_NUM_THREADS=1 each: torch's default threads on 2 shared cores made meshing about 3.5x
 slower (173 s against 49 s per set of 48 sofas).
 """
@@ -18,6 +25,7 @@ slower (173 s against 49 s per set of 48 sofas).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -46,7 +54,7 @@ def main() -> None:
     ap.add_argument("--val-seed", type=int, default=1)
     ap.add_argument("--val-count", type=int, default=16)
     ns = ap.parse_args()
-    folder = ROOT / "out" / "bench" / "imnet" / f"val_{ns.family}_{ns.val_seed}"
+    folder = ROOT / "out" / "bench" / "imnet" / f"val_{ns.family}_{ns.val_seed}_{ns.val_count}"
     if (folder / "collection.json").is_file():
         val = collection.load(folder)
     else:
@@ -76,8 +84,12 @@ def main() -> None:
                     + [f"{sum(r['single'] for r in rs)}/{sum(r['shapes'] for r in rs)}"])
     print(f"\n{ns.family}: {len(reference)} validation shapes (seed {ns.val_seed}); "
           f"{ns.count} generated per seed, means over seeds\n")
-    print(table(["set", "iterations", "seeds", "COV %", "MMD-CD x1e-3", "1-NNA %",
-                 "single closed"], rows))
+    text = table(["set", "iterations", "seeds", "COV %", "MMD-CD x1e-3", "1-NNA %",
+                  "single closed"], rows)
+    print(text)
+    (folder / "gan_check.json").write_text(json.dumps(
+        {"spaces": [str(p) for p in ns.spaces], "seeds": ns.seeds, "count": ns.count,
+         "resolution": ns.resolution, "runs": runs, "table": text}, indent=1))
 
 
 if __name__ == "__main__":
