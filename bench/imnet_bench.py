@@ -38,7 +38,6 @@ import fcntl
 import json
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +57,7 @@ from blender_sdf_recon.core import (  # noqa: E402
 )
 from blender_sdf_recon.core.errors import NoSurfaceError  # noqa: E402
 from blender_sdf_recon.core.mesh import Mesh, sample_surface  # noqa: E402
+from blender_sdf_recon.core.spacefile import learned_settings  # noqa: E402
 
 FAMILIES = ("chair", "sofa")
 GEN_SEEDS = (0, 1, 2)
@@ -90,11 +90,6 @@ def collection_for(family: str, out: Path):
     return collection.load(d)
 
 
-def ae_settings(s) -> dict:
-    """The settings that decide an IM-AE space (not where or on how many threads it ran)."""
-    return {k: v for k, v in asdict(s).items() if k not in ("threads", "device")}
-
-
 def voxel_pieces(coll, names) -> dict:
     """How many of the shapes' own 64^3 training voxels are one piece: 6- and 26-connected
     components of the occupied voxels, and the volume marched at 0.5 (padded, so closed) as one
@@ -117,7 +112,7 @@ def train_ae(coll, path: Path, results: dict, key: str):
     preset's, else trained afresh, dropping every result made with the old one."""
     s = imnet.imnet_preset("fast")
     cached = results.get(key, {})
-    if path.is_file() and cached.get("settings") == ae_settings(s):
+    if path.is_file() and cached.get("settings") == learned_settings(s):
         return spaces.load(path)[1]
     if key in results:
         print(f"{path.name}: settings differ from the fast preset's; training afresh",
@@ -135,7 +130,7 @@ def train_ae(coll, path: Path, results: dict, key: str):
     results[key] = {"voxel_seconds": t_vox, "train_seconds": space.history["seconds"],
                     "final_loss": space.history["epoch_loss"][-1],
                     "stage_start_loss": space.history["stage_start_loss"],
-                    "settings": ae_settings(s)}
+                    "settings": learned_settings(s)}
     return space
 
 

@@ -9,8 +9,8 @@ Each SPACE is an IM-AE space file with a generator (``space train-gan``); the fi
 training features also give the Gaussian (fitted to them, as imnet_bench.py does) and the
 "training features, decoded" row. 48 shapes per seed, meshed at 64^3, 2,048 surface points per
 shape, Chamfer-L2 (x 1e-3). The validation collection (16 shapes of seed 1 by default) is made
-once in out/bench/imnet/val_<family>_<seed>_<count>; the table and every seed's scores are
-written beside it as gan_check.json. Used to choose the fast GAN preset's iterations
+once in out/bench/imnet/val_<family>_<seed>_<count>; the latest run's table and every seed's
+scores are written beside it as gan_check.json. Used to choose the fast GAN preset's iterations
 (imnet.GAN_PRESETS; seed 1, 16 shapes) and, with a collection no choice was made on, to compare
 the generators on more reference shapes than the bench's 16 test shapes:
 

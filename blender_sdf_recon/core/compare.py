@@ -35,13 +35,14 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import NoSurfaceError, SDFReconError
 from .progress import ensure
+from .spacefile import learned_settings
 
 METHODS = ("poisson", "neural", "sap")
 #: per-shape methods' settings: positions only, so Poisson and the neural decoder estimate
@@ -131,14 +132,10 @@ def _model_file(out: Path, model, preset: str, noise: float | None) -> Path:
 def _matches(space, settings, names) -> bool:
     """Whether a saved space was trained with ``settings`` on ``names``."""
     try:
-        saved = asdict(space.settings)
+        saved = learned_settings(space.settings)
     except TypeError:
         return False
-    wanted = asdict(settings)
-    skip = {"device", "threads"}
-    return (list(space.names) == list(names)
-            and {k: v for k, v in saved.items() if k not in skip}
-            == {k: v for k, v in wanted.items() if k not in skip})
+    return list(space.names) == list(names) and saved == learned_settings(settings)
 
 
 def ensure_space(collection, model, preset: str, noise: float | None, out: Path,

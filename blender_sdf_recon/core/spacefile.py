@@ -6,7 +6,7 @@ them. No torch here."""
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,8 @@ SPACE_FORMAT = "blender_sdf_recon.space"
 SPACE_VERSION = 1
 #: settings a preset never sets (they say where and how to run, not what is learned)
 NOT_PRESET = ("preset", "seed", "device", "threads")
+#: settings that say only where a model ran, never what it learned
+RUN_ONLY = ("device", "threads")
 #: training shapes (codes) a space may hold: bounds a file's name list and code table
 MAX_SHAPES = 100_000
 #: characters of one shape name (names travel in the file's JSON header, which modelfile bounds)
@@ -28,6 +30,12 @@ def check_fields(settings) -> None:
     """Every field of a settings dataclass against its spec (type, range, choices)."""
     for f in fields(settings):
         check_value(f.name, getattr(settings, f.name), f.default, f.metadata)
+
+
+def learned_settings(settings) -> dict:
+    """A settings dataclass as a dict without :data:`RUN_ONLY`: two models whose learned
+    settings are equal were trained alike, wherever they ran."""
+    return {k: v for k, v in asdict(settings).items() if k not in RUN_ONLY}
 
 
 def check_size(count: int, most: int, network: str, advice: str) -> None:
