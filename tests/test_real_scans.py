@@ -587,11 +587,15 @@ def test_a_big_job_stops_within_a_second(method, phase):
         jobs.forget(job)
 
 
-def test_the_neighbour_query_after_merging_is_the_fresh_one():
+@pytest.mark.parametrize("block", [1 << 16, 1000])
+def test_the_neighbour_query_after_merging_is_the_fresh_one(block, monkeypatch):
     """Cleaning asks its K neighbours again after merging duplicates only for the points the
     merge touched (a 1 M-point scan with 142 duplicates: 2 s instead of 7 s); the neighbour
-    sets and distances are those of a fresh query."""
+    sets and distances are those of a fresh query, in one block or in many (the cancellable
+    steps)."""
     from blender_sdf_recon.core import neighbors
+
+    monkeypatch.setattr(clean, "BLOCK", block)
 
     rng = np.random.default_rng(0)
     p, _ = shapes.sample("torus", 40_000, seed=3)
@@ -609,6 +613,35 @@ def test_the_neighbour_query_after_merging_is_the_fresh_one():
     d3, i3 = neighbors.knn(q, clean.K)
     assert np.array_equal(d2, d3)
     assert (np.sort(i2, axis=1) == np.sort(i3, axis=1)).all()
+
+
+def test_block_wise_gathers_are_the_plain_ones_and_stop_on_a_cancel():
+    """A cancel is checked between the blocks in which big arrays are first written (fresh
+    memory cost 1-2.6 s per 192 MB on the test VM, which a cancel waited out)."""
+    from blender_sdf_recon.core import neighbors
+    from blender_sdf_recon.core.progress import Cancelled, Progress
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((10_000, 4))
+    rows = rng.permutation(10_000)[:7_001]
+    assert np.array_equal(neighbors.gather(a, rows, block=1000), a[rows])
+    assert np.array_equal(neighbors.gather(a[:, 0], rows, block=64), a[rows, 0])
+    assert neighbors.touched((5, 3), np.intp).shape == (5, 3)
+
+    class CancelAfter(Progress):
+        def __init__(self, checks):
+            super().__init__()
+            self.checks = checks
+
+        def check(self):
+            self.checks -= 1
+            if self.checks < 0:
+                raise Cancelled()
+
+    for checks in (0, 3, 12):  # in the touch, in the gather after it
+        with pytest.raises(Cancelled):
+            neighbors.gather(a, rows, CancelAfter(checks), block=1000)
+    neighbors.gather(a, rows, CancelAfter(16), block=1000)  # 8 + 8 blocks: checks enough
 
 
 def test_the_neighbour_query_in_the_trees_order_is_the_plain_one():

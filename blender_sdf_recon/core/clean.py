@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .neighbors import knn
+from .neighbors import BLOCK, knn, query
 
 #: neighbours per point for the outlier statistics and the duplicate search
 K = 8
@@ -74,10 +74,11 @@ def robust_diagonal(points: np.ndarray) -> float:
     return diag
 
 
-def _components(idx: np.ndarray, linked: np.ndarray) -> tuple[int, np.ndarray]:
+def _components(idx: np.ndarray, linked: np.ndarray, check=None) -> tuple[int, np.ndarray]:
     """Connected components of the graph whose edges are ``i -> idx[i, j]`` where
     ``linked[i, j]``: an (N, k) CSR matrix built in place, unlinked entries pointing at their
-    own row (a self-loop changes no component), so no edge list is ever materialised."""
+    own row (a self-loop changes no component), so no edge list is ever materialised.
+    ``check``: called (to raise on a cancel) before the one scipy call that cannot stop."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -85,8 +86,12 @@ def _components(idx: np.ndarray, linked: np.ndarray) -> tuple[int, np.ndarray]:
     index = np.int32 if n < 2**31 - 1 else np.int64
     own = np.arange(n, dtype=index)[:, None]
     cols = np.where(linked & (idx < n), idx, own).astype(index, copy=False).ravel()
+    if check is not None:
+        check()
     indptr = np.arange(0, n * k + 1, k, dtype=np.int64 if n * k >= 2**31 else index)
-    graph = csr_matrix((np.ones(n * k, dtype=np.int8), cols, indptr), shape=(n, n))
+    # float64 weights: connected_components converts any other type to float64 first; with
+    # int8 it took 2.7-2.9 s on 1 M points, with float64 0.5 s (it cannot be cancelled)
+    graph = csr_matrix((np.ones(n * k), cols, indptr), shape=(n, n))
     return connected_components(graph, directed=False)
 
 
@@ -113,6 +118,8 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
         count, labels = connected_components(graph, directed=False)
     else:
         count, labels = _components(idx, close)
+    if progress is not None:  # each step below is ~0.1-0.4 s on 1 M points
+        progress.check()
     # number the groups by their first point, so the output keeps the input's order
     first = np.full(count, n, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n))
@@ -126,10 +133,14 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
     sizes = np.bincount(labels, minlength=count).astype(np.float64)
     merged = np.stack([np.bincount(labels, weights=points[:, a], minlength=count)
                        for a in range(3)], axis=1) / sizes[:, None]
+    if progress is not None:
+        progress.check()
     merged_normals = None
     if normals is not None:
         total = np.stack([np.bincount(labels, weights=normals[:, a], minlength=count)
                           for a in range(3)], axis=1)
+        if progress is not None:
+            progress.check()
         length = np.linalg.norm(total, axis=1)
         cancel = length < 1e-6 * sizes  # opposite normals on the same spot: keep the first
         total[cancel] = normals[first[cancel]]
@@ -145,7 +156,7 @@ def requery_after_merge(points, d, idx, labels, progress=None):
     distance; only the others are asked again. The same neighbour sets as a fresh query (the
     order of exactly equal distances aside), for a fraction of its cost when few points merged;
     a fresh query when many did."""
-    from .neighbors import tree_of
+    from .neighbors import gather, tree_of
 
     n_old, n_new = len(labels), len(points)
     sizes = np.bincount(labels, minlength=n_new)
@@ -156,9 +167,16 @@ def requery_after_merge(points, d, idx, labels, progress=None):
     multi[:n_old] = sizes[labels] > 1
     first = np.full(n_new, n_old, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n_old))
-    old_idx = idx[first]
-    new_d = d[first]
-    again = multi[old_idx].any(axis=1) | multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])
+    # the (N, K) steps in blocks with a cancel check between them (each took 1-2.6 s at once)
+    old_idx = gather(idx, first, progress, BLOCK)
+    new_d = gather(d, first, progress, BLOCK)
+    again = multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])
+    for start in range(0, n_new, BLOCK):
+        if progress is not None:
+            progress.check()
+        again[start:start + BLOCK] |= multi[old_idx[start:start + BLOCK]].any(axis=1)
+    if progress is not None:
+        progress.check()
     tree = tree_of(points)
     merged_at = np.nonzero(sizes > 1)[0]
     if len(merged_at):
@@ -176,22 +194,27 @@ def requery_after_merge(points, d, idx, labels, progress=None):
         if len(cand):
             gap, _ = tree_of(points[merged_at]).query(points[cand], k=1, workers=-1)
             again[cand[gap <= new_d[cand, -1]]] = True
-    if progress is not None:
-        progress.check()
-    np.minimum(old_idx, n_old - 1, out=old_idx)
-    new_idx = labels[old_idx]
+    new_idx = old_idx  # renumbered in place, block by block
+    for start in range(0, n_new, BLOCK):
+        if progress is not None:
+            progress.check()
+        part = new_idx[start:start + BLOCK]
+        np.minimum(part, n_old - 1, out=part)
+        part[...] = labels[part]
     del old_idx
     rows = np.nonzero(again)[0]
     if len(rows):
         k = int(min(K, n_new - 1))
-        dd, ii = tree.query(points[rows], k=k + 1, workers=-1)
+        dd, ii = query(tree, points[rows], k=k + 1, progress=progress)
         new_d[rows, :k], new_idx[rows, :k] = dd[:, 1:], ii[:, 1:]
     return new_d, new_idx
 
 
-def outlier_mask(points, d, idx):
+def outlier_mask(points, d, idx, progress=None):
     """(statistical outliers, detached groups, typical spacing) for ``points`` and their
-    neighbour distances ``d`` / indices ``idx``."""
+    neighbour distances ``d`` / indices ``idx``; ``progress`` is checked for a cancel between
+    the steps."""
+    check = progress.check if progress is not None else (lambda: None)
     n = len(points)
     with np.errstate(over="ignore", invalid="ignore"):
         mean_d = d.mean(axis=1)
@@ -203,8 +226,11 @@ def outlier_mask(points, d, idx):
     detached = np.zeros(n, dtype=bool)
     if typical > 0 and n > 2 * K:
         # the tree reports "no neighbour" as index n (distance inf) for far-out coordinates
+        check()
         linked = (d <= LINK * typical) & ~sor[:, None] & ~sor[np.minimum(idx, n - 1)]
-        count, labels = _components(idx, linked)
+        check()
+        count, labels = _components(idx, linked, check)
+        check()
         if count > 1:
             sizes = np.bincount(labels[~sor], minlength=count)
             main = int(np.argmax(sizes))
@@ -259,7 +285,9 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         d, idx = requery_after_merge(local, d, idx, labels[0], progress)
     if progress is not None:
         progress.update("cleaning", 0.8, detail="outliers")
-    sor, detached, typical = outlier_mask(local, d, idx)
+    sor, detached, typical = outlier_mask(local, d, idx, progress)
+    if progress is not None:
+        progress.check()
     drop = sor | detached
     if drop.any():
         keep = ~drop

@@ -30,8 +30,8 @@ def query(tree, points: np.ndarray, k: int = 1, progress=None, block: int = BLOC
             progress.check()
         return tree.query(points, k=k, **kw)
     shape = (n,) if k == 1 else (n, k)
-    d = np.empty(shape, dtype=np.float64)
-    i = np.empty(shape, dtype=np.intp)
+    d = touched(shape, np.float64, progress, block)
+    i = touched(shape, np.intp, progress, block)
     for start in range(0, n, block):
         if progress is not None:
             progress.check()
@@ -41,6 +41,31 @@ def query(tree, points: np.ndarray, k: int = 1, progress=None, block: int = BLOC
         rows = slice(start, start + block) if order is None else order[start:start + block]
         d[rows], i[rows] = tree.query(points[rows], k=k, **kw)
     return d, i
+
+
+def touched(shape, dtype, progress=None, block: int = BLOCK) -> np.ndarray:
+    """``np.empty(shape, dtype)`` with its memory written in blocks of ``block`` rows, checking
+    ``progress`` for a cancel between them. A process's first touch of fresh memory can be
+    slow: on the 2-core VM the tests run on, 192 MB took 1-2.6 s, all of it inside the first
+    query block when that block's rows (in the tree's order) lie all over the output, so a
+    cancel waited that long. Touched in order, the same cost comes in cancellable pieces."""
+    out = np.empty(shape, dtype=dtype)
+    for start in range(0, len(out), block):
+        if progress is not None:
+            progress.check()
+        out[start:start + block] = 0
+    return out
+
+
+def gather(array: np.ndarray, rows: np.ndarray, progress=None, block: int = BLOCK):
+    """``array[rows]`` in blocks of ``block`` rows, checking ``progress`` for a cancel between
+    them (a one-shot gather of 1 M neighbour lists into fresh memory took 1.6 s)."""
+    out = touched((len(rows),) + array.shape[1:], array.dtype, progress, block)
+    for start in range(0, len(rows), block):
+        if progress is not None:
+            progress.check()
+        out[start:start + block] = array[rows[start:start + block]]
+    return out
 
 
 def tree_of(points: np.ndarray):
