@@ -102,6 +102,25 @@ def test_samples_are_split_by_point_and_follow_the_normal(sphere_cloud):
     assert abs(np.std(yt) - 0.05) < 0.002
 
 
+def test_space_samples_follow_the_surface_samples_in_one_array(sphere_cloud):
+    """The space samples are written after the surface samples into one allocation (joining
+    30 M + 3 M rows by np.concatenate took 7.9 s no cancel could stop): the same rows as the
+    surface samples alone followed by the space sampler's own draw, blocks or not."""
+    p, n = sphere_cloud
+    ns = S.neural_preset("fast", space_samples=0.3)
+    x, y = neural.Samples(p, n, ns, 5).draw_train()
+    alone = neural.Samples(p, n, S.neural_preset("fast", space_samples=0.0), 5)
+    xs_near, ys_near = alone.draw_train()
+    space = neural.SpaceSampler(alone.points[alone.train_idx], alone.normals[alone.train_idx],
+                                bounds=alone.space_bounds)
+    space.BLOCK = 100  # many blocks: the same numbers as one draw
+    xs, ys = space.draw(int(round(0.3 * len(xs_near))), alone.rng, min_distance=ns.clamp)
+    assert 0 < len(xs) < int(round(0.3 * len(xs_near)))  # some dropped near the surface
+    assert x.dtype == xs.dtype == np.float32 and y.shape == (len(x), 1)
+    np.testing.assert_array_equal(x, np.concatenate([xs_near, xs]))
+    np.testing.assert_array_equal(y, np.concatenate([ys_near, ys]))
+
+
 @pytest.mark.slow
 def test_sphere_trains_to_within_three_percent():
     p, n = shapes.sample("sphere", 400, seed=0)

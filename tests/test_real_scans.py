@@ -644,6 +644,39 @@ def test_block_wise_gathers_are_the_plain_ones_and_stop_on_a_cancel():
     neighbors.gather(a, rows, CancelAfter(16), block=1000)  # 8 + 8 blocks: checks enough
 
 
+def test_a_call_that_cannot_check_is_left_at_once_on_a_cancel():
+    """progress.cancellable runs a long call that cannot check for a cancel (importing torch,
+    a 30 M permutation, a tree build) beside a thread that does: a cancel is raised at once
+    and the call finishes unseen; without a cancel its value or its error comes back."""
+    import threading
+    import time
+
+    from blender_sdf_recon.core.progress import Cancelled, Progress, cancellable
+
+    progress = Progress()
+    assert cancellable(progress, sorted, [3, 1, 2], reverse=True) == [3, 2, 1]
+    assert cancellable(None, max, 4, 7) == 7
+    with pytest.raises(ZeroDivisionError):
+        cancellable(progress, lambda: 1 / 0)
+    release = threading.Event()
+    finished = threading.Event()
+
+    def slow():
+        release.wait(10.0)  # releases the GIL, as torch and scipy's tree build do
+        finished.set()
+        return "late"
+
+    threading.Timer(0.2, progress.cancel).start()
+    t0 = time.monotonic()
+    with pytest.raises(Cancelled):
+        cancellable(progress, slow)
+    assert time.monotonic() - t0 < 1.0 and not finished.is_set()
+    release.set()
+    assert finished.wait(5.0)
+    with pytest.raises(Cancelled):  # already cancelled: not even started
+        cancellable(progress, pytest.fail, "ran after a cancel")
+
+
 def test_the_neighbour_query_in_the_trees_order_is_the_plain_one():
     """knn asks the tree in its own leaf order (cache-friendly) and returns rows in the
     points' order: the same as one plain query, in blocks or not."""

@@ -177,7 +177,7 @@ def requery_after_merge(points, d, idx, labels, progress=None):
         again[start:start + BLOCK] |= multi[old_idx[start:start + BLOCK]].any(axis=1)
     if progress is not None:
         progress.check()
-    tree = tree_of(points)
+    tree = tree_of(points, progress)
     merged_at = np.nonzero(sizes > 1)[0]
     if len(merged_at):
         # rows that a merged point now lies within the K-th distance of: the points within

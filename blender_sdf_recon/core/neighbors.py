@@ -68,13 +68,16 @@ def gather(array: np.ndarray, rows: np.ndarray, progress=None, block: int = BLOC
     return out
 
 
-def tree_of(points: np.ndarray):
+def tree_of(points: np.ndarray, progress=None):
     """A k-d tree for many queries: built by sliding midpoints (``balanced_tree=False``), twice
     as fast to build on 1 M scan points (0.2 s vs 0.4 s) as the median split and as fast to
-    ask."""
+    ask. With ``progress``, a cancel during the build is seen at once (the build itself runs
+    on; see :func:`.progress.cancellable`)."""
     from scipy.spatial import cKDTree
 
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+    from .progress import cancellable
+
+    return cancellable(progress, cKDTree, points, balanced_tree=False, compact_nodes=False)
 
 
 def knn(points: np.ndarray, k: int, progress=None, tree=None, phase: str | None = None,
@@ -84,7 +87,7 @@ def knn(points: np.ndarray, k: int, progress=None, tree=None, phase: str | None 
     k = int(min(k, len(points) - 1))
     if k < 1:
         return np.empty((len(points), 0)), np.empty((len(points), 0), dtype=np.intp)
-    tree = tree_of(points) if tree is None else tree
+    tree = tree_of(points, progress) if tree is None else tree
     # asked in the tree's leaf order (its points, so neighbours in turn); any permutation of
     # the rows gives the same results, so a tree of other points of the same count is safe
     order = tree.indices if tree.n == len(points) else None

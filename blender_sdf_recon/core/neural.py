@@ -23,7 +23,8 @@ import numpy as np
 
 from . import modelfile
 from .errors import ModelFileError, ResourceError, SDFReconError
-from .progress import CheckOnly, Progress, ensure
+from .neighbors import touched
+from .progress import CheckOnly, Progress, cancellable, ensure
 from .settings import NeuralSettings, ReconstructionSettings
 
 MODEL_FORMAT = "blender_sdf_recon.decoder"
@@ -213,12 +214,15 @@ class Samples:
     #: float64 temporaries to a few tens of MB whatever the cloud
     BLOCK = 1 << 10
 
-    def _expand(self, idx, name, rng):
+    def _expand(self, idx, name, rng, extra: int = 0):
+        """(x, y) of ``idx``'s samples, in arrays with ``extra`` more rows after them (for the
+        space samples: one allocation, no copy of tens of millions of rows to join them)."""
         ns, points, normals = self.ns, self.points, self.normals
         k = ns.samples_per_point
         near = int(round(ns.near_fraction * k)) if ns.near_fraction > 0 else 0
-        x = np.empty((len(idx) * k, 3), dtype=np.float32)
-        y = np.empty((len(idx) * k, 1), dtype=np.float32)
+        rows_out = len(idx) * k + extra
+        x = touched((rows_out, 3), np.float32, self.progress)
+        y = touched((rows_out, 1), np.float32, self.progress)
         own_points, own_normals = points[idx], normals[idx]
         tree = self._tree(name, idx) if ns.target in ("nearest", "mixed") else None
         for start in range(0, len(idx), self.BLOCK):
@@ -248,15 +252,19 @@ class Samples:
 
     def draw_train(self, rng=None):
         rng = rng or self.rng
-        x, y = self._expand(self.train_idx, "train", rng)
-        if self.ns.space_samples > 0:
+        near = len(self.train_idx) * self.ns.samples_per_point
+        space = int(round(self.ns.space_samples * near)) if self.ns.space_samples > 0 else 0
+        # one allocation for both kinds, written in cancellable blocks: joining 30 M surface
+        # samples and 3 M space samples by np.concatenate took 7.9 s that no cancel could stop
+        x, y = self._expand(self.train_idx, "train", rng, extra=space)
+        if space:
             if self._space is None:
                 self._space = SpaceSampler(self.points[self.train_idx],
                                            self.normals[self.train_idx],
                                            progress=self.progress, bounds=self.space_bounds)
-            xs, ys = self._space.draw(int(round(self.ns.space_samples * len(x))), rng,
-                                      min_distance=self.ns.clamp)
-            x, y = np.concatenate([x, xs]), np.concatenate([y, ys])
+            kept = self._space.draw(space, rng, min_distance=self.ns.clamp,
+                                    out=(x[near:], y[near:]))
+            x, y = x[:near + kept], y[:near + kept]
         return x, y
 
     def draw_val(self, rng=None):
@@ -319,20 +327,31 @@ class SpaceSampler:
     #: trilinear sign lookup each (about 0.2 s on one core; 65,536 took 0.9 s)
     BLOCK = 1 << 14
 
-    def draw(self, count, rng, min_distance=0.0):
+    def draw(self, count, rng, min_distance=0.0, out=None):
+        """(points (M, 3), targets (M, 1)) as float32: ``count`` drawn, the M whose target is
+        at least ``min_distance`` kept. With ``out`` (two float32 arrays of at least
+        ``count`` rows) they are written to its first M rows and M is returned instead. Drawn
+        block by block, the same numbers as one draw of (count, 3)."""
         lo, hi = self.bounds
-        q = lo + rng.random((count, 3)) * (hi - lo)
-        target = np.empty(count, dtype=np.float64)
-        step = self.BLOCK
-        for start in range(0, count, step):
+        if out is None:
+            out = (np.empty((count, 3), dtype=np.float32),
+                   np.empty((count, 1), dtype=np.float32))
+            kept = self.draw(count, rng, min_distance, out)
+            return out[0][:kept], out[1][:kept]
+        x, y = out
+        kept = 0
+        for start in range(0, count, self.BLOCK):
             if self.progress is not None:
                 self.progress.check()
-            block = q[start:start + step]
+            block = lo + rng.random((min(self.BLOCK, count - start), 3)) * (hi - lo)
             v, _ = self.field(block)
             sign = np.where(self.sign_field(block)[0] < 0, -1.0, 1.0)
-            target[start:start + len(block)] = sign * np.abs(v)
-        keep = np.abs(target) >= min_distance
-        return q[keep].astype(np.float32), target[keep].reshape(-1, 1).astype(np.float32)
+            target = sign * np.abs(v)
+            keep = np.abs(target) >= min_distance
+            m = int(keep.sum())
+            x[kept:kept + m], y[kept:kept + m, 0] = block[keep], target[keep]
+            kept += m
+        return kept
 
 
 # --------------------------------------------------------------------------------------------
@@ -467,8 +486,11 @@ def train(points: np.ndarray, normals: np.ndarray, settings: ReconstructionSetti
 
 
 def _train(points, normals, settings, progress):
-    torch = _torch()
     progress = ensure(progress)
+    # importing torch (1.6 s; prepare_field has done it when it called this) and its
+    # optimisers (the first AdamW: 1.5 s) cannot check for a cancel by themselves; both run
+    # beside a thread that does
+    torch = cancellable(progress, _torch)
     ns = settings.neural
     seed = settings.seed
     device = resolve_device(ns.device)
@@ -488,12 +510,14 @@ def _train(points, normals, settings, progress):
     xt, yt = sampler.draw_train()
     val = sampler.draw_val()
     timings["sampling"] = time.perf_counter() - t0
+    progress.check()
 
     t0 = time.perf_counter()
     # a geometric initialisation starts from the sphere through the points' mean radius
     init_radius = float(np.linalg.norm(p_norm, axis=1).mean())
     model = build_decoder(ns, init_radius).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=ns.lr, weight_decay=ns.weight_decay)
+    opt = cancellable(progress, torch.optim.AdamW, model.parameters(), lr=ns.lr,
+                      weight_decay=ns.weight_decay)
     forward = torch.compile(model) if ns.compile else model
     xt_t, yt_t = torch.from_numpy(xt).to(device), torch.from_numpy(yt).to(device)
     xv_t = yv_t = None
@@ -531,7 +555,8 @@ def _train(points, normals, settings, progress):
             n = len(x_new)
             batch = min(ns.batch_size, n)
             steps_per_epoch = max(1, n // batch)
-        perm = torch.randperm(n, generator=gen).to(device)
+        # 1.6 s for 30 M samples, which cannot check for a cancel by itself
+        perm = cancellable(progress, torch.randperm, n, generator=gen).to(device)
         running, count = 0.0, 0
         for b in range(steps_per_epoch):
             if step >= total_steps:
@@ -779,6 +804,7 @@ def prepare_field(points, normals, settings: ReconstructionSettings, progress=No
         _check_fits(field, points, ns.load_model)
         info["trained"] = trained
         return field, info
+    cancellable(progress, _torch)  # importing torch (1.6 s) cannot check for a cancel itself
     threads = _set_threads(ns.threads)
     trained = train(points, normals, settings, progress)
     trained.padding = settings.padding

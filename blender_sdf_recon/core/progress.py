@@ -160,3 +160,33 @@ class CheckOnly:
 
     def check(self) -> None:
         self._parent.check()
+
+
+def cancellable(progress, fn, *args, poll: float = 0.05, **kwargs):
+    """``fn(*args, **kwargs)``, with ``progress`` checked for a cancel every ``poll`` seconds
+    while it runs: for one long call that cannot check by itself (a 30 M-entry permutation,
+    a k-d tree build). It runs in a helper thread while this one waits; on a cancel this
+    raises :class:`Cancelled` at once and the call finishes unseen, its result dropped. Only
+    calls that release the GIL (torch operations, scipy's tree build, numpy copies) let the
+    waiting thread check; scipy's connected_components does not, so it is not wrapped."""
+    if progress is None:
+        return fn(*args, **kwargs)
+    progress.check()
+    outcome = {}
+
+    def run():
+        try:
+            outcome["value"] = fn(*args, **kwargs)
+        except BaseException as exc:  # handed to the caller below
+            outcome["error"] = exc
+
+    helper = threading.Thread(target=run, name="sdf-recon-call", daemon=True)
+    helper.start()
+    while True:
+        helper.join(poll)
+        if not helper.is_alive():
+            break
+        progress.check()
+    if "error" in outcome:
+        raise outcome["error"]
+    return outcome["value"]
