@@ -131,14 +131,19 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
     if labels_out is not None:
         labels_out.append(labels)
     sizes = np.bincount(labels, minlength=count).astype(np.float64)
-    merged = np.stack([np.bincount(labels, weights=points[:, a], minlength=count)
-                       for a in range(3)], axis=1) / sizes[:, None]
-    if progress is not None:
-        progress.check()
+
+    def sums(values):  # per group, an axis at a time with a cancel check between (each
+        out = np.empty((count, 3))  # took up to 0.3 s on 1 M points in a fresh process)
+        for a in range(3):
+            if progress is not None:
+                progress.check()
+            out[:, a] = np.bincount(labels, weights=values[:, a], minlength=count)
+        return out
+
+    merged = sums(points) / sizes[:, None]
     merged_normals = None
     if normals is not None:
-        total = np.stack([np.bincount(labels, weights=normals[:, a], minlength=count)
-                          for a in range(3)], axis=1)
+        total = sums(normals)
         if progress is not None:
             progress.check()
         length = np.linalg.norm(total, axis=1)
