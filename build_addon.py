@@ -3,6 +3,7 @@
     python build_addon.py                      # Linux x86_64 (default)
     python build_addon.py --platform all       # one zip per platform
     python build_addon.py --platform windows-x64 macos-arm64
+    python build_addon.py --with-torch         # the zip that also carries PyTorch (CPU)
 
 Blender ships numpy but not scipy or scikit-image, so each zip bundles those wheels and their
 dependencies (never numpy: a bundled numpy would shadow Blender's own) for one platform and for
@@ -11,11 +12,20 @@ distributions' own builds such as Debian's 4.3). They are listed in the zip's
 blender_manifest.toml, as the extension format requires, and Blender installs only the wheels
 that match its platform and Python. Wheels are downloaded with pip into
 build/wheels/<platform>/<python tag>/ once and reused.
+
+``--with-torch`` builds, per platform, the zip that also bundles PyTorch's CPU wheels and their
+dependencies for each of those Pythons where the registry has a CPU wheel (Linux: PyTorch's
+own CPU index, as PyPI's Linux torch is a CUDA build; Windows and macOS arm64: PyPI). A pair
+without one is named in the build's output and in the zip's ``bundled_torch.json``, which the
+add-on's preferences read to say so; a platform with none gets no such zip. Every zip carries a
+pip wheel in ``vendor/`` (not installed by Blender) for the preferences' PyTorch installer.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import re
 import shutil
 import subprocess
@@ -42,6 +52,26 @@ PLATFORMS = {
     "macos-arm64": ["macosx_12_0_arm64"],
     "macos-x64": ["macosx_12_0_x86_64"],
 }
+#: pip --platform tags for torch and its dependencies where they differ from PLATFORMS: torch's
+#: macOS wheels need macOS 14 (Blender's own minimum is older; the README says so)
+TORCH_PLATFORMS = {"macos-arm64": ["macosx_14_0_arm64"], "macos-x64": ["macosx_14_0_x86_64"]}
+#: the pip the preferences' installer runs (from its wheel: Debian's Blender has no pip)
+PIP = "pip==26.3.1"
+#: where each platform's CPU build of torch is (None: PyPI, whose wheels there are CPU builds)
+TORCH_CPU_INDEX = {"linux-x64": "https://download.pytorch.org/whl/cpu"}
+#: marker environments of the target platforms, to evaluate a wheel's Requires-Dist
+MARKER_ENV = {
+    "linux-x64": {"platform_system": "Linux", "sys_platform": "linux", "os_name": "posix",
+                  "platform_machine": "x86_64"},
+    "windows-x64": {"platform_system": "Windows", "sys_platform": "win32", "os_name": "nt",
+                    "platform_machine": "AMD64"},
+    "macos-arm64": {"platform_system": "Darwin", "sys_platform": "darwin", "os_name": "posix",
+                    "platform_machine": "arm64"},
+    "macos-x64": {"platform_system": "Darwin", "sys_platform": "darwin", "os_name": "posix",
+                  "platform_machine": "x86_64"},
+}
+#: requirement names that make a torch wheel a CUDA build
+CUDA_PACKAGES = ("nvidia-", "cuda-", "triton")
 EXCLUDE_DIRS = {"__pycache__"}
 EXCLUDE_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 
@@ -78,6 +108,114 @@ def _download(platform: str, python: str, abi: str, target: Path) -> list[Path]:
     return wheels
 
 
+def torch_version() -> str:
+    """The torch release the add-on is tested with: one home, core/torchsetup.py."""
+    text = (PACKAGE / "core" / "torchsetup.py").read_text()
+    return re.search(r'^TORCH_VERSION = "([^"]+)"', text, flags=re.M).group(1)
+
+
+def _pip_download(args: list[str]) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--quiet",
+           "--disable-pip-version-check", *args]
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
+def _target_args(platform: str, python: str, abi: str) -> list[str]:
+    args = ["--python-version", python, "--implementation", "cp", "--abi", abi]
+    for tag in TORCH_PLATFORMS.get(platform, PLATFORMS[platform]):
+        args += ["--platform", tag]
+    return args
+
+
+def wheel_requirements(wheel: Path, platform: str, python: str) -> list[str]:
+    """The wheel's Requires-Dist that apply on ``platform`` under ``python`` (no extras)."""
+    from packaging.markers import Marker
+    from packaging.requirements import Requirement
+
+    with zipfile.ZipFile(wheel) as zf:
+        meta = next(n for n in zf.namelist() if n.endswith(".dist-info/METADATA"))
+        text = zf.read(meta).decode("utf-8", "replace")
+    env = {"python_version": python, "python_full_version": f"{python}.0",
+           "implementation_name": "cpython", "platform_python_implementation": "CPython",
+           "extra": "", **MARKER_ENV[platform]}
+    wanted = []
+    for line in text.splitlines():
+        if not line.startswith("Requires-Dist:"):
+            continue
+        req = Requirement(line.split(":", 1)[1].strip())
+        if req.marker is None or Marker(str(req.marker)).evaluate(env):
+            wanted.append(str(req).split(";")[0].strip())
+    return wanted
+
+
+def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
+    """PyTorch's CPU wheels and their dependencies for ``platform``: (wheels, {python: torch
+    wheel name}, {python: why there is none})."""
+    version = torch_version()
+    wheels: dict[str, Path] = {}
+    have: dict[str, str] = {}
+    missing: dict[str, str] = {}
+    for python, abi in PYTHONS.items():
+        target = cache / platform / f"torch-{version}-{abi}"
+        target.mkdir(parents=True, exist_ok=True)
+        rejected = target / "no-cpu-wheel.txt"
+        if rejected.exists():
+            missing[python] = rejected.read_text().strip()
+            continue
+        torch_wheels = sorted(target.glob("torch-*.whl"))
+        if not torch_wheels:
+            args = _target_args(platform, python, abi) + ["--no-deps", "--dest", str(target)]
+            if platform in TORCH_CPU_INDEX:
+                args += ["--extra-index-url", TORCH_CPU_INDEX[platform]]
+            print(f"[build] looking for PyTorch {version} (CPU) for {platform}, Python {python}",
+                  flush=True)
+            proc = _pip_download(args + [f"torch=={version}"])
+            torch_wheels = sorted(target.glob("torch-*.whl"))
+            if proc.returncode != 0 or not torch_wheels:
+                reason = (f"the registry has no PyTorch {version} wheel for Python {python} on "
+                          f"{platform}")
+                missing[python] = reason
+                rejected.write_text(reason + "\n")
+                continue
+        torch_wheel = torch_wheels[-1]
+        requirements = wheel_requirements(torch_wheel, platform, python)
+        cuda = [r for r in requirements if r.lower().startswith(CUDA_PACKAGES)]
+        if cuda:
+            names = ", ".join(sorted({re.split(r"[<>=!~\[ ]", r)[0] for r in cuda}))
+            reason = (f"the registry has only PyTorch's CUDA build for Python {python} on "
+                      f"{platform} ({torch_wheel.name} needs {names}: several GB), no CPU wheel")
+            missing[python] = reason
+            rejected.write_text(reason + "\n")
+            torch_wheel.unlink()  # hundreds of MB that no zip will carry
+            continue
+        deps_done = target / "deps.done"
+        if not deps_done.exists():
+            proc = _pip_download(_target_args(platform, python, abi)
+                                 + ["--dest", str(target), *requirements])
+            if proc.returncode != 0:
+                raise SystemExit(f"could not download PyTorch's dependencies for {platform}, "
+                                 f"Python {python}: {proc.stderr.strip()[-800:]}")
+            deps_done.write_text("\n".join(requirements) + "\n")
+        if any(w.name.startswith("numpy-") for w in target.glob("*.whl")):
+            raise SystemExit("refusing to bundle numpy (Blender ships its own)")
+        have[python] = torch_wheel.name
+        for wheel in sorted(target.glob("*.whl")):
+            wheels.setdefault(wheel.name, wheel)
+    return sorted(wheels.values(), key=lambda w: w.name), have, missing
+
+
+def download_pip(cache: Path) -> Path:
+    target = cache / "pip"
+    target.mkdir(parents=True, exist_ok=True)
+    found = sorted(target.glob("pip-*.whl"))
+    if not found:
+        proc = _pip_download(["--no-deps", "--dest", str(target), PIP])
+        if proc.returncode != 0:
+            raise SystemExit(f"could not download {PIP}: {proc.stderr.strip()[-800:]}")
+        found = sorted(target.glob("pip-*.whl"))
+    return found[-1]
+
+
 def manifest_with(text: str, platform: str, wheels: list[Path]) -> str:
     """The source manifest with this zip's ``platforms`` and ``wheels`` added before its first
     table (the source has neither: Blender refuses an empty ``platforms`` list)."""
@@ -109,23 +247,55 @@ def version() -> str:
     return re.search(r'^version = "([^"]+)"', text, flags=re.M).group(1)
 
 
-def build(platform: str, out_dir: Path, cache: Path) -> Path:
+def build(platform: str, out_dir: Path, cache: Path, with_torch: bool = False) -> Path | None:
+    """One platform's zip; with ``with_torch`` the one that also carries PyTorch (None, and
+    the reason printed, where the registry has no CPU wheel for any supported Python)."""
     wheels = download_wheels(platform, cache)
+    pip_wheel = download_pip(cache)
+    torch_note = None
+    suffix = ""
+    if with_torch:
+        torch_wheels, have, missing = download_torch(platform, cache)
+        for python, reason in missing.items():
+            print(f"[build] {platform}, Python {python}: no PyTorch bundled: {reason}",
+                  flush=True)
+        if not have:
+            print(f"[build] {platform}: no zip with PyTorch (no CPU wheel for any supported "
+                  "Python)", flush=True)
+            return None
+        names = {w.name for w in wheels}
+        wheels = sorted(wheels + [w for w in torch_wheels if w.name not in names],
+                        key=lambda w: w.name)
+        torch_note = {"version": torch_version(), "pythons": sorted(have),
+                      "wheels": have, "missing": missing}
+        suffix = "-torch"
     manifest = manifest_with((PACKAGE / "blender_manifest.toml").read_text(), platform, wheels)
     out_dir.mkdir(parents=True, exist_ok=True)
-    target = out_dir / f"blender_sdf_recon-{version()}-{platform.replace('-', '_')}.zip"
-    tmp = target.with_suffix(".zip.part")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        # the extension layout: manifest and package files at the zip root
-        zf.writestr("blender_manifest.toml", manifest)
-        for path in package_files():
-            zf.write(path, path.relative_to(PACKAGE).as_posix())
-        for wheel in wheels:  # wheels are zips already: store them
-            zf.write(wheel, f"wheels/{wheel.name}", compress_type=zipfile.ZIP_STORED)
-    tmp.replace(target)
+    target = out_dir / (f"blender_sdf_recon-{version()}-{platform.replace('-', '_')}"
+                        f"{suffix}.zip")
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.part")
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            # the extension layout: manifest and package files at the zip root
+            zf.writestr("blender_manifest.toml", manifest)
+            for path in package_files():
+                zf.write(path, path.relative_to(PACKAGE).as_posix())
+            if torch_note is not None:
+                zf.writestr("bundled_torch.json", json.dumps(torch_note, indent=1))
+            for wheel in wheels:  # wheels are zips already: store them
+                zf.write(wheel, f"wheels/{wheel.name}", compress_type=zipfile.ZIP_STORED)
+            # not in the manifest: Blender must not install pip; the installer runs it
+            zf.write(pip_wheel, f"vendor/{pip_wheel.name}", compress_type=zipfile.ZIP_STORED)
+        tmp.replace(target)
+    finally:
+        tmp.unlink(missing_ok=True)
     size = target.stat().st_size / 1e6
-    print(f"[build] {target.relative_to(ROOT) if target.is_relative_to(ROOT) else target} "
-          f"({size:.1f} MB, {len(wheels)} wheels)")
+    shown = target.relative_to(ROOT) if target.is_relative_to(ROOT) else target
+    carried = ""
+    if torch_note is not None:
+        carried = (f"; PyTorch {torch_note['version']} for Python "
+                   f"{', '.join(torch_note['pythons'])}")
+    print(f"[build] {shown} ({size:.1f} MB, {len(wheels)} wheels{carried})", flush=True)
     return target
 
 
@@ -138,14 +308,17 @@ def main(argv=None) -> int:
     parser.add_argument("--wheel-cache", default=str(ROOT / "build" / "wheels"),
                         help="where downloaded wheels are kept between builds")
     parser.add_argument("--clean", action="store_true", help="download the wheels again")
+    parser.add_argument("--with-torch", action="store_true",
+                        help="build the zip that also bundles PyTorch's CPU wheels (where the "
+                             "registry has them for the platform and Python)")
     args = parser.parse_args(argv)
     platforms = list(PLATFORMS) if "all" in args.platform else args.platform
     cache = Path(args.wheel_cache)
     if args.clean and cache.exists():
         shutil.rmtree(cache)
-    for platform in platforms:
-        build(platform, Path(args.out), cache)
-    return 0
+    built = [build(platform, Path(args.out), cache, with_torch=args.with_torch)
+             for platform in platforms]
+    return 0 if any(z is not None for z in built) else 1
 
 
 if __name__ == "__main__":

@@ -233,6 +233,33 @@ def mesh_seconds(record: dict) -> tuple[float | None, str]:
     return total, "Reconstructed"
 
 
+def device_used(record: dict) -> str:
+    """Where a result's learned steps ran, from its stats: 'CPU (1 thread)', 'CUDA (cuda:0)',
+    'Apple MPS'; '' for a method that records none (the tangent plane)."""
+    found = []
+
+    def walk(value):
+        if isinstance(value, dict):
+            device = value.get("device")
+            if isinstance(device, str) and device:
+                found.append((device, value.get("threads")))
+            for item in value.values():
+                walk(item)
+
+    walk(record.get("stats", {}))
+    if not found:
+        return ""
+    device, threads = found[0]
+    kind = device.split(":")[0]
+    if kind == "cpu":
+        return f"CPU ({threads} thread{'s' if threads != 1 else ''})" if threads else "CPU"
+    if kind == "cuda":
+        return f"CUDA ({device})"
+    if kind == "mps":
+        return "Apple MPS"
+    return device
+
+
 def result_record(obj) -> dict | None:
     """The settings, timings, stats (and metrics) stored on a result object."""
     return objects.load_json(obj, RESULT_KEY) if obj is not None else None

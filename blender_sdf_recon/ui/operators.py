@@ -9,7 +9,7 @@ import bpy
 from bpy.props import BoolProperty, CollectionProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..blender import background, objects, pipeline, shapespace
+from ..blender import background, objects, pipeline, shapespace, torchsetup
 from ..core import jobs, methods
 from ..core import settings as S
 from ..core.errors import SDFReconError
@@ -40,7 +40,7 @@ def _redraw(context, viewport: bool = False) -> None:
     wm = context.window_manager
     for window in wm.windows:
         for area in window.screen.areas:
-            if area.type == "STATUSBAR" or (viewport and area.type == "VIEW_3D"):
+            if area.type in ("STATUSBAR", "PREFERENCES") or (viewport and area.type == "VIEW_3D"):
                 area.tag_redraw()
             elif area.type == "VIEW_3D":
                 for region in area.regions:
@@ -200,19 +200,25 @@ class _ModalJob:
         else:
             self.report({"INFO"}, f"{obj.name}: {task.summary}")
 
+    def _error(self, message: str) -> None:
+        self.report({"ERROR"}, message)
+
+    def _cancelled(self) -> None:
+        self.report({"INFO"}, "Cancelled")
+
     def execute(self, context):
         """Blocking run (scripts and --background)."""
         try:
             task = self.make_task(context)
             obj = task.run_blocking(Progress(echo=print if bpy.app.background else None))
         except SDFReconError as exc:
-            self.report({"ERROR"}, str(exc))
+            self._error(str(exc))
             return {"CANCELLED"}
         except MemoryError:
-            self.report({"ERROR"}, "Ran out of memory; lower the resolution")
+            self._error("Ran out of memory; lower the resolution")
             return {"CANCELLED"}
         except OSError as exc:
-            self.report({"ERROR"}, f"{exc.strerror or exc}: {exc.filename or ''}")
+            self._error(f"{exc.strerror or exc}: {exc.filename or ''}")
             return {"CANCELLED"}
         self._select(context, obj)
         self._report_done(obj, task)
@@ -224,7 +230,7 @@ class _ModalJob:
         try:
             self._task = self.make_task(context).start()
         except SDFReconError as exc:
-            self.report({"ERROR"}, str(exc))
+            self._error(str(exc))
             return {"CANCELLED"}
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -256,16 +262,16 @@ class _ModalJob:
         self._cleanup(context)
         if state == background.CANCELLED:
             task.release()
-            self.report({"INFO"}, "Cancelled")
+            self._cancelled()
             return {"CANCELLED"}
         if state == background.FAILED:
             task.release()
-            self.report({"ERROR"}, task.error)
+            self._error(task.error)
             return {"CANCELLED"}
         try:
             obj = task.finish()
         except SDFReconError as exc:
-            self.report({"ERROR"}, str(exc))
+            self._error(str(exc))
             return {"CANCELLED"}
         self._select(context, obj)
         self._report_done(obj, task)
@@ -317,8 +323,9 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
         method = methods.REGISTRY.get(context.scene.sdf_recon.method)
         missing = preferences.missing_modules(method) if method is not None else []
         if missing:
-            cls.poll_message_set(f"The {method.label} method needs {', '.join(missing)}, which "
-                                 "is not installed in Blender's Python")
+            cure = (torchsetup.why_missing() if missing == ["PyTorch"] else
+                    f"{', '.join(missing)} is not installed in Blender's Python")
+            cls.poll_message_set(f"The {method.label} method needs {', '.join(missing)}. {cure}")
             return False
         return True
 
@@ -358,7 +365,8 @@ class SDF_RECON_OT_remesh(_ModalJob, bpy.types.Operator):
             cls.poll_message_set("Make a Neural result with a saved decoder active")
             return False
         if not preferences.torch_available():
-            cls.poll_message_set("Re-meshing a decoder needs PyTorch")
+            cls.poll_message_set(f"Re-meshing a decoder needs PyTorch. "
+                                 f"{torchsetup.why_missing()}")
             return False
         return True
 
@@ -566,8 +574,7 @@ def _space_busy(cls) -> bool:
 
 def _torch_missing(cls) -> bool:
     if not preferences.torch_available():
-        cls.poll_message_set("Shape spaces need PyTorch, which is not installed in Blender's "
-                             "Python")
+        cls.poll_message_set(f"Shape spaces need PyTorch. {torchsetup.why_missing()}")
         return True
     return False
 

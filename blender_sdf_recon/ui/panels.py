@@ -10,6 +10,7 @@ from ..blender import pipeline, shapespace
 from ..core import jobs, methods
 from ..core import settings as S
 from . import operators, preferences, properties
+from .drawing import draw_job, job_lines  # noqa: F401  (job_lines: tests read it here)
 
 #: what fits the default sidebar width at the default UI scale, read off screenshots of
 #: Debian's Blender 4.3 under Xvfb (tests/test_real_window.py): characters on a full-width
@@ -76,33 +77,6 @@ def grid_estimate(obj, st) -> str:
     return f"Grid {cells}, about {mem}"
 
 
-def job_lines(state) -> tuple[str, list[str]]:
-    """The progress bar's text and the lines under it, each short enough for the sidebar:
-    "9.7% training" / "epoch 41 of 1000" / "46 s, about 422 s left" / "loss 0.01361"."""
-    bar = f"{100 * state.fraction:.0f}% {state.phase}"
-    lines = [state.detail] if state.detail else []
-    eta = state.eta
-    lines.append(f"{state.elapsed:.0f} s" + (f", about {eta:.0f} s left" if eta is not None
-                                             else ""))
-    if state.train_loss is not None:
-        val = f" (val {state.val_loss:.5f})" if state.val_loss is not None else ""
-        lines.append(f"loss {state.train_loss:.5f}{val}")
-    elif state.val_loss is not None:
-        lines.append(f"val loss {state.val_loss:.5f}")
-    return bar, lines
-
-
-def draw_job(layout, job) -> None:
-    _, state = job.progress.snapshot()
-    bar, lines = job_lines(state)
-    col = layout.column(align=True)
-    col.progress(factor=state.fraction, type="BAR", text=bar)
-    for line in lines:
-        col.label(text=line)
-    op = layout.operator(operators.SDF_RECON_OT_cancel.bl_idname, text="Cancel", icon="CANCEL")
-    op.object_name = job.key
-
-
 class SDF_RECON_PT_main(bpy.types.Panel):
     bl_label = "SDF Reconstruction"
     bl_idname = "SDF_RECON_PT_main"
@@ -125,7 +99,7 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         if missing:
             # the method's name is in the menu just above; a long one ("Shape As Points")
             # would push the line past the sidebar's width
-            layout.label(text=f"Needs {', '.join(missing)} (not installed)", icon="ERROR")
+            draw_missing(layout, missing)
         layout.prop(st, "resolution")
         layout.prop(st, "padding")
         estimate = grid_estimate(obj, st)
@@ -152,6 +126,15 @@ class SDF_RECON_PT_main(bpy.types.Panel):
             draw_job(layout.column(), job)
         else:
             layout.operator(operators.SDF_RECON_OT_reconstruct.bl_idname, icon="MESH_ICOSPHERE")
+
+
+def draw_missing(layout, missing: list[str]) -> None:
+    """What a method or panel lacks, and the button that leads to the cure."""
+    col = layout.column(align=True)
+    col.label(text=f"Needs {', '.join(missing)} (not installed)", icon="ERROR")
+    if "PyTorch" in missing:
+        col.operator("sdf_recon.show_torch_install", text="Install PyTorch…",
+                     icon="PREFERENCES")
 
 
 class _SubPanel:
@@ -198,6 +181,9 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
         seconds, what = pipeline.mesh_seconds(rec)
         if seconds is not None:
             col.label(text=f"{what} in {seconds:.2f} s")
+        ran_on = pipeline.device_used(rec)
+        if ran_on:
+            col.label(text=f"Ran on {ran_on}")
         for line in cleaning_lines(rec.get("stats", {}).get("cleaning", {})):
             col.label(text=line)
         if rec.get("model_path"):
@@ -306,6 +292,8 @@ class SDF_RECON_PT_space(_SubPanel, bpy.types.Panel):
     def draw(self, context):
         layout = self.split_layout()
         st = context.scene.sdf_recon
+        if not preferences.torch_available():
+            draw_missing(layout, ["PyTorch"])
         layout.prop(st, "space_collection")
         layout.operator(operators.SDF_RECON_OT_space_collection.bl_idname,
                         icon="OUTLINER_COLLECTION")

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import bpy
 
+from ..blender import torchsetup
 from ..core import jobs
-from . import operators, panels, preferences, properties
+from . import operators, panels, preferences, properties, torch_ops
 
 #: what register() registered, for unregister()
 _CLASSES: list = []
@@ -19,9 +20,11 @@ def _cancel_jobs_on_load(*_args):
 
 def register():
     # the settings' PropertyGroups are made from the method registry as it is now
+    # the add-on's own PyTorch (Preferences > Install PyTorch) imports from its folder
+    torchsetup.start()
     properties.CLASSES = properties.build_classes()
     _CLASSES[:] = (properties.CLASSES + preferences.CLASSES + operators.CLASSES
-                   + panels.CLASSES)
+                   + torch_ops.CLASSES + panels.CLASSES)
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
