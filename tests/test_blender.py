@@ -323,3 +323,33 @@ def test_an_outdated_display_group_is_replaced_for_its_users(bpy_clean, shared_d
     for obj in (first, second):
         assert obj.modifiers[display.MODIFIER_NAME].node_group == groups[0]
     assert evaluated_point_count(bpy, first) == 1002
+
+
+def test_each_points_results_have_a_collection_and_the_newest_is_the_one_seen(bpy_clean,
+                                                                              shared_data):
+    """Two results of the same points sit on top of each other (same transform) and z-fight:
+    each points object's results go to '<points> results' and a new one hides the older
+    ones (the eye icon), unless Hide Older Results is off; another object's results stay."""
+    bpy = bpy_clean
+    bpy.ops.sdf_recon.import_pts(filepath=str(shared_data("sphere.pts")))
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, location=(5, 0, 0))
+    other = bpy.context.active_object
+    st = bpy.context.scene.sdf_recon
+    st.resolution = 24
+    assert bpy.ops.sdf_recon.reconstruct(object_name="sphere") == {"FINISHED"}
+    assert bpy.ops.sdf_recon.reconstruct(object_name=other.name) == {"FINISHED"}
+    first = bpy.data.objects["sphere_tangent"]
+    results = bpy.data.collections["sphere results"]
+    assert first.name in results.objects and results.name in \
+        bpy.context.scene.collection.children
+    assert not first.hide_get()
+    assert bpy.ops.sdf_recon.reconstruct(object_name="sphere") == {"FINISHED"}
+    second = bpy.context.active_object
+    assert second.name == "sphere_tangent.001" and second.name in results.objects
+    assert first.hide_get() and not second.hide_get()
+    assert not bpy.data.objects[f"{other.name}_tangent"].hide_get()  # another object's result
+    assert not bpy.data.objects["sphere"].hide_get()  # the points stay visible
+    st.hide_older_results = False
+    assert bpy.ops.sdf_recon.reconstruct(object_name="sphere") == {"FINISHED"}
+    third = bpy.context.active_object
+    assert not second.hide_get() and not third.hide_get() and first.hide_get()

@@ -132,9 +132,11 @@ class BackgroundTask:
         return " ".join(f"{w[0].upper()}{w[1:]}." for w in warnings) if warnings else ""
 
 
-def reconstruction(obj, settings) -> BackgroundTask:
-    """Reconstruct ``obj``: numpy copies are taken now, the result object is made at finish."""
+def reconstruction(obj, settings, hide_older: bool = True) -> BackgroundTask:
+    """Reconstruct ``obj``: numpy copies are taken now, the result object is made at finish
+    (hiding the older results of the same points unless ``hide_older`` is False)."""
     inputs = pipeline.job_inputs(obj, settings)
+    inputs.extra["hide_older"] = hide_older
     return BackgroundTask(inputs.object_name, "reconstruct",
                           lambda progress: pipeline.run_job(inputs, progress),
                           lambda result: pipeline.finish_job(inputs, result))

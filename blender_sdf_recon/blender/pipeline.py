@@ -114,13 +114,45 @@ def run_job(inputs: JobInputs, progress: core.Progress | None = None) -> core.Re
     return core.reconstruct(inputs.points, inputs.normals, inputs.settings, progress)
 
 
+def results_collection(points_name: str, parent_name: str | None = None):
+    """The collection ``<points> results`` that holds the reconstructions of one points object,
+    inside the points object's own collection (made when missing)."""
+    parent = bpy.data.collections.get(parent_name) if parent_name else None
+    if parent is None:
+        parent = bpy.context.scene.collection
+    name = f"{points_name} results"
+    found = parent.children.get(name)
+    if found is None:
+        found = bpy.data.collections.new(name)
+        parent.children.link(found)
+    return found
+
+
+def hide_older_results(collection, points_name: str) -> list[str]:
+    """Hide (in the viewport, as the eye icon does) the results of ``points_name`` already in
+    ``collection``, so the newest is the one seen (two results of the same points sit on top of
+    each other and z-fight). Returns the names hidden."""
+    hidden = []
+    for obj in collection.objects:
+        record = result_record(obj)
+        if record is None or record.get("source_object") != points_name:
+            continue
+        try:
+            if not obj.hide_get():
+                obj.hide_set(True)
+                hidden.append(obj.name)
+        except RuntimeError:
+            pass  # not in this view layer
+    return hidden
+
+
 def finish_job(inputs: JobInputs, result: core.ReconstructionResult):
-    """Create the result object (main thread). Returns it."""
-    collection = bpy.data.collections.get(inputs.collection_name) if inputs.collection_name \
-        else None
-    if collection is None:
-        collection = bpy.context.scene.collection
+    """Create the result object in ``<points> results`` (main thread), hiding the older results
+    of the same points unless ``inputs.extra["hide_older"]`` is False. Returns it."""
+    collection = results_collection(inputs.object_name, inputs.collection_name)
     t0 = time.perf_counter()
+    if inputs.extra.get("hide_older", True):
+        hide_older_results(collection, inputs.object_name)
     name = objects.unique_name(inputs.result_name)
     obj = objects.insert_mesh(name, result.mesh, matrix_world=inputs.matrix_world,
                               collection=collection)

@@ -343,7 +343,8 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
             prefs = preferences.get(context)
             group.save_model = pipeline.default_model_path(
                 obj.name, prefs.model_dir if prefs is not None else "")
-        return background.reconstruction(obj, settings)
+        return background.reconstruction(obj, settings,
+                                         hide_older=context.scene.sdf_recon.hide_older_results)
 
 
 class SDF_RECON_OT_remesh(_ModalJob, bpy.types.Operator):

@@ -109,6 +109,7 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         switch = layout.column()
         switch.use_property_split = False  # its label is longer than the split's column
         switch.prop(st, "remove_outliers")
+        switch.prop(st, "hide_older_results")
         row = layout.row(align=True)
         row.operator(operators.SDF_RECON_OT_estimate_normals.bl_idname, text="Estimate",
                      icon="NORMALS_VERTEX")

@@ -154,6 +154,11 @@ _top.update({
         type=bpy.types.Object, name="Reference", poll=_is_mesh,
         description="Ground-truth mesh to score a reconstruction against"),
     "show_advanced": BoolProperty(name="Advanced", default=False),
+    "hide_older_results": BoolProperty(
+        name="Hide Older Results", default=True,
+        description="Hide the earlier results of the same points when a new one appears "
+                    "(they sit on top of each other); each points object's results are in "
+                    "its own '<points> results' collection"),
     "reference_kind": EnumProperty(
         name="Reference", default="OBJECT",
         items=[("OBJECT", "Object", "A mesh object in the scene (world space)"),
