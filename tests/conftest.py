@@ -21,6 +21,37 @@ SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
 
 
+#: markers of the full tier: a plain ``pytest`` (the fast tier, for every commit) leaves these
+#: out; ``pytest --full`` (what .ci/run runs) includes them
+FULL_TIER = ("slow", "matrix", "realwindow")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--full", action="store_true", default=False,
+                     help="the full tier: also the slow, Blender-matrix and real-window tests "
+                          "(what CI runs); without it only the fast tier runs")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The fast tier by default: tests marked slow, matrix or realwindow are deselected unless
+    --full (or SDF_RECON_FULL=1) is given, a -m expression chooses, or tests were named
+    (``pytest tests/test_x.py`` runs everything in that file)."""
+    if config.getoption("--full") or os.environ.get("SDF_RECON_FULL") == "1":
+        return
+    if config.getoption("-m") or os.environ.get("SDF_RECON_MATRIX_INNER") == "1":
+        return
+    named = [a for a in config.args if Path(a.split("::")[0]).resolve() != ROOT / "tests"]
+    if named:
+        return
+    keep, dropped = [], []
+    for item in items:
+        slow = any(item.get_closest_marker(m) is not None for m in FULL_TIER)
+        (dropped if slow else keep).append(item)
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = keep
+
+
 def shared(name: str) -> Path:
     path = SHARED / name
     if not path.exists():

@@ -173,6 +173,7 @@ def test_collection_is_checked():
 # training and the space
 
 
+@pytest.mark.slow
 def test_trained_codes_reconstruct_their_own_shapes(space, held_out):
     assert space.names == NAMES and space.codes.shape == (4, 16)
     assert space.history["data_loss"][-1] < 0.5 * space.history["data_loss"][0]

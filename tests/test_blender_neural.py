@@ -53,6 +53,7 @@ def test_background_mode_runs_blocking_and_saves_the_decoder(bpy_clean, tmp_path
     assert pipeline.result_record(result)["resolution"] == 48
 
 
+@pytest.mark.slow
 def test_cancel_after_the_first_epoch_leaves_the_scene_unchanged(bpy_clean):
     from blender_sdf_recon.blender import background
     from blender_sdf_recon.core import settings as S
@@ -133,6 +134,7 @@ def test_a_decoder_that_cannot_be_saved_keeps_the_result_and_warns(bpy_clean, tm
     assert background.reconstruction(obj, S.ReconstructionSettings()).warning == ""
 
 
+@pytest.mark.slow
 def test_comparison_shows_metrics_and_times_of_the_mesh_it_draws(bpy_clean, tmp_path):
     """Issue 11: Render Comparison's table showed dashes for an evaluated result and put the
     re-meshed face count beside the first mesh's training time."""

@@ -12,6 +12,7 @@ def normals_of(obj):
     return buf.reshape(-1, 3)
 
 
+@pytest.mark.slow
 def test_three_column_import_estimates_normals_and_says_so(bpy_clean, tmp_path):
     bpy = bpy_clean
     from blender_sdf_recon import core
@@ -78,6 +79,7 @@ def bare_vertex_object(bpy, name, points):
     return obj
 
 
+@pytest.mark.slow
 def test_estimate_operator_on_a_bare_vertex_mesh(bpy_clean):
     bpy = bpy_clean
     from blender_sdf_recon.core import shapes
@@ -115,6 +117,7 @@ def test_reconstruct_any_mesh_object_with_poisson(bpy_clean):
     assert abs(radius.mean() - 2.0) < 0.03
 
 
+@pytest.mark.slow
 def test_reconstruct_with_estimate_mode_from_the_panel(bpy_clean):
     bpy = bpy_clean
     from blender_sdf_recon.core import shapes

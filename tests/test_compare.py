@@ -44,6 +44,7 @@ def _run(tiny, out, *extra):
                      str(out), "--quiet", *extra])
 
 
+@pytest.mark.slow
 def test_the_command_writes_both_tables_and_the_scores(tiny, capsys):
     out = tiny[0] / "report"
     assert _run(tiny, out) == 0

@@ -3,11 +3,13 @@
 import sys
 
 import numpy as np
+import pytest
 from conftest import ROOT
 
 from blender_sdf_recon import core
 
 
+@pytest.mark.slow
 def test_generator_reproduces_committed_clouds(tmp_path):
     sys.path.insert(0, str(ROOT / "data"))
     import generate

@@ -52,6 +52,7 @@ def test_adaptive_finds_several_separate_parts():
     assert hausdorff(dense, adapt) < g.spacing
 
 
+@pytest.mark.slow
 def test_512_grid_is_practical_and_bounded():
     """A 512^3 grid (135M lattice points) estimates well under 4 GB and extracts."""
     g = gridmod.Grid((-1.0, -1.0, -1.0), 2.0 / 512, (513, 513, 513))

@@ -164,6 +164,7 @@ def test_voxel_cache_is_reused_and_keyed(coll):
 # training
 
 
+@pytest.mark.slow
 def test_progressive_stage_starts_from_the_previous_weights(data):
     vox, names = data
     s = tiny(stages="16,32", stage_epochs="80,1")
@@ -177,6 +178,7 @@ def test_progressive_stage_starts_from_the_previous_weights(data):
     assert start[1] < 0.75 * fresh, (start, fresh)
 
 
+@pytest.mark.slow
 def test_auto_encoder_reconstructs_its_shapes_better_than_chance(data, space):
     vox, names = data
     s = space.settings
@@ -337,6 +339,7 @@ def test_deepsdf_needs_an_iteration():
 # the CLI, collection to generated meshes
 
 
+@pytest.mark.slow
 def test_cli_train_gan_generate_and_prior(coll, tmp_path, capsys):
     ae = tmp_path / "im.safetensors"
     assert cli.main(["space", "train", str(coll.root), "--model", "imnet", "--stages", "16",

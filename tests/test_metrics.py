@@ -100,6 +100,7 @@ def test_bunny_ground_truth_scores_itself_perfectly(shared_data):
     assert m["chamfer_l1_rel"] < 1e-9 and m["fscore"] == 1.0
 
 
+@pytest.mark.slow
 def test_a_few_large_triangles_get_their_own_search_and_the_distance_stays_exact():
     """One huge triangle used to widen every query's candidate ball to its radius (scoring
     Open3D's 5.8 M-face mesh did not finish in 30 minutes); it is searched apart now."""

@@ -73,6 +73,7 @@ def test_modal_run_finishes_and_builds_the_result_on_the_last_tick(bpy_clean, sh
     assert any("faces" in msg for _, msg in op.reports)
 
 
+@pytest.mark.slow
 def test_esc_stops_training_within_a_second_and_changes_nothing(bpy_clean):
     pytest.importorskip("torch")
     bpy = bpy_clean

@@ -231,6 +231,7 @@ def test_bf16_falls_back_to_float32_where_unsupported(sphere_cloud, monkeypatch)
     assert neural.autocast_dtype("bf16", torch.device("cpu")) is None
 
 
+@pytest.mark.slow
 def test_cancel_stops_training_promptly(sphere_cloud):
     import threading
     import time
@@ -252,6 +253,7 @@ def test_cancel_stops_training_promptly(sphere_cloud):
     jobs.forget(job)
 
 
+@pytest.mark.slow
 def test_cli_neural_save_load_and_remesh(shared_data, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     model = tmp_path / "m.pt"

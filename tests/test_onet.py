@@ -181,6 +181,7 @@ def test_sample_cache_is_reused_keyed_and_repaired(coll):
 # training
 
 
+@pytest.mark.slow
 def test_onet_reconstructs_its_training_shapes_far_better_than_chance(data, space):
     _, samples, names = data
     h = space.history

@@ -49,6 +49,7 @@ def test_iso_level_is_the_mean_indicator_at_the_points():
     assert field(inside)[0][0] < 0 and (field(outside)[0] > 0).all()
 
 
+@pytest.mark.slow
 def test_poisson_on_the_bunny_beats_the_open3d_figures(shared_data):
     cloud = core.read_points(shared_data("bunny-1000.pts"))
     gt = core.read_mesh(shared_data("bunny_gt.ply"))
@@ -90,6 +91,7 @@ def test_torch_fft_path_matches_numpy():
 
 
 @pytest.mark.parametrize("hermite, count", [(False, 2000), (True, 1000)])
+@pytest.mark.slow
 def test_estimated_normals_on_a_sphere_within_five_degrees(hermite, count):
     p, truth = shapes.sample("sphere", count, seed=6)
     est, report = N.estimate_oriented(p, 8, hermite_refine=hermite)
@@ -128,6 +130,7 @@ def test_refinement_grid_follows_the_density():
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus", "rounded_box", "thin_figure"])
+@pytest.mark.slow
 def test_repair_restores_a_random_tenth_of_flipped_normals(shape):
     p, n = shapes.sample(shape, 2000, seed=7)
     rng = np.random.default_rng(8)
@@ -143,6 +146,7 @@ def test_repair_restores_a_random_tenth_of_flipped_normals(shape):
 
 
 @pytest.mark.parametrize("name, bound", [("bunny-1000.pts", 1.35), ("bunny-500.pts", 1.5)])
+@pytest.mark.slow
 def test_bunny_without_normals_estimate_then_poisson(shared_data, name, bound):
     """The issue asks for 10%. PCA + propagation + Poisson refinement + the Hermite
     refinement reach 1.25x the true-normal Chamfer on bunny-1000 and 1.38x on bunny-500;
@@ -243,6 +247,7 @@ def test_xyz_with_three_or_six_columns(tmp_path):
                          require_normals=False)
 
 
+@pytest.mark.slow
 def test_cli_refuses_three_columns_without_the_flag_and_estimates_with_it(tmp_path):
     import os
     import subprocess
@@ -266,6 +271,7 @@ def test_cli_refuses_three_columns_without_the_flag_and_estimates_with_it(tmp_pa
 
 @pytest.mark.parametrize("stage", ["orienting", "Poisson refinement 1 of 12",
                                    "smoothest surface through 1500 points"])
+@pytest.mark.slow
 def test_normal_estimation_honours_a_cancel_inside_its_long_loops(stage):
     """A cancel asked for during the per-point orientation loop, between Poisson refinement
     rounds, or between the Hermite refinement's iterations stops the estimation there (the

@@ -79,6 +79,7 @@ def offset_meshes(tmp_path_factory):
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj"])
 @pytest.mark.parametrize("offset", ["utm", "1e9"])
+@pytest.mark.slow
 def test_an_offset_cloud_gives_the_same_mesh_in_every_format(offset_meshes, offset, suffix):
     """6.7-11.8 % radial error at 1e6 and every vertex on one point at 1e9, before. (At 1e9
     the input coordinates themselves are only good to 2-5e-7: float64's spacing there.)"""
@@ -182,6 +183,7 @@ def test_exact_duplicates_change_nothing_in_the_neural_method(shared_data):
 
 
 @pytest.mark.parametrize("far", [1e7, 1e308])
+@pytest.mark.slow
 def test_one_far_point_is_dropped_and_counted(shared_data, tmp_path, far):
     """One point at 1e7 gave a 20-face mesh (exit 0); one at 1e308 'all points on one line'."""
     cloud = core.read_points(shared_data("bunny-1000.pts"))
@@ -221,6 +223,7 @@ def test_a_detached_cluster_is_dropped(shared_data):
     assert np.ptp(result.mesh.vertices, axis=0).max() < 1.5 * np.ptp(cloud.points, axis=0).max()
 
 
+@pytest.mark.slow
 def test_clean_clouds_lose_no_point(shared_data):
     """No false outliers on the clouds the project knows: sparse, thin, noisy, open."""
     rng = np.random.default_rng(0)
@@ -490,6 +493,7 @@ def _set_setting(key, value):
     (lambda m: m.update(scale=-1.0), "scale"),
     (lambda m: m.update(center="middle"), "finite"),
 ])
+@pytest.mark.slow
 def test_damaged_model_settings_are_refused(saved_decoder, tmp_path, edit, fragment):
     from blender_sdf_recon.core import neural
 

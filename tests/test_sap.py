@@ -99,6 +99,7 @@ def chamfer_to_sphere(points, vectors, grid, sigma_world):
                       emd_samples=0)["chamfer_l1"], field, flipped
 
 
+@pytest.mark.slow
 def test_optimisation_brings_a_noisy_sphere_closer_and_keeps_it_outward():
     p = noisy_sphere()
     ss = sap.SapSettings(iterations=60, samples=4000, threads=1)
@@ -115,6 +116,7 @@ def test_optimisation_brings_a_noisy_sphere_closer_and_keeps_it_outward():
     assert len(r.losses) == 60 and all(np.isfinite(r.losses))
 
 
+@pytest.mark.slow
 def test_reconstruct_and_the_cli_run_on_positions_only(tmp_path):
     p = noisy_sphere(800, seed=2)
     s = core.ReconstructionSettings(method="sap", resolution=32)

@@ -85,6 +85,7 @@ def test_the_sparse_mesh_is_closed_and_matches_the_dense_one(both):
     assert mesh.signed_volume() > 0  # outward faces
 
 
+@pytest.mark.slow
 def test_a_hole_in_the_points_is_closed_like_the_dense_solve_closes_it(monkeypatch):
     """Blocks with no point nearby are solved where the coarse surface passes, so Poisson's
     closing surface is meshed there too (here: a sphere with a cap cut away)."""
@@ -118,6 +119,7 @@ def test_a_hole_in_the_points_is_closed_like_the_dense_solve_closes_it(monkeypat
     assert abs(sparse.area() / dense.area() - 1) < 1e-3
 
 
+@pytest.mark.slow
 def test_auto_picks_the_sparse_solver_above_192_cells_and_the_setting_overrides():
     p, n = shapes.sample("torus", 3000, seed=0)
     small = core.reconstruct(p, n, core.ReconstructionSettings(method="poisson",
@@ -135,6 +137,7 @@ def test_auto_picks_the_sparse_solver_above_192_cells_and_the_setting_overrides(
 
 
 @pytest.mark.parametrize("phase", ["coarse", "block", "fitting"])
+@pytest.mark.slow
 def test_cancel_stops_the_sparse_solve_within_a_second(phase):
     import threading
 
@@ -250,6 +253,7 @@ def test_the_sparse_estimate_is_within_a_quarter_of_the_measured_peak():
     assert abs(m["estimate"] - measured) <= 0.25 * measured, (m, measured)
 
 
+@pytest.mark.slow
 def test_cancel_stops_the_block_meshing_within_a_second():
     import threading
 
@@ -300,6 +304,7 @@ def sphere_fits():
     return out
 
 
+@pytest.mark.slow
 def test_the_fit_pulls_the_surface_onto_a_dense_cloud(sphere_fits):
     shape = _two_spheres()
     err = {}
@@ -318,6 +323,7 @@ def test_the_fit_pulls_the_surface_onto_a_dense_cloud(sphere_fits):
     assert _open_edges(fitted.mesh) == 0  # the blocks still weld
 
 
+@pytest.mark.slow
 def test_the_fit_moves_the_surface_by_at_most_its_clamp(sphere_fits):
     from blender_sdf_recon.core.mesh import MeshDistance
 
@@ -328,6 +334,7 @@ def test_the_fit_moves_the_surface_by_at_most_its_clamp(sphere_fits):
     assert d.max() / voxel < sp.FIT_CLAMP + 0.05, d.max() / voxel
 
 
+@pytest.mark.slow
 def test_the_fit_leaves_the_surface_across_a_hole_alone(monkeypatch):
     """Where Poisson closes a hole there are no points to fit: the field more than the fit's
     reach from every point is the unfitted solve's, bit for bit."""

@@ -72,6 +72,7 @@ def test_cutoff_removes_phantom_sheets_on_an_open_cloud():
     assert far_cut <= cutoff + 2 * cut.stats["voxel_size"]
 
 
+@pytest.mark.slow
 def test_cutoff_removes_phantom_sheets_of_a_sparse_thin_figure():
     """1,000 points on a figure whose limbs are thinner than the point spacing: nearest planes
     behind a limb flip the sign far away and grow sheets to the grid edge."""
@@ -85,6 +86,7 @@ def test_cutoff_removes_phantom_sheets_of_a_sparse_thin_figure():
 
 
 @pytest.mark.parametrize("cutoff", [2.0, 3.0, 4.0, 6.0])
+@pytest.mark.slow
 def test_cutoff_changes_nothing_on_a_dense_clean_cloud(cutoff):
     """Faces are only made where all cube corners are trusted, so a narrow band can lose a
     sliver of surface but never lets the outside in and doubles the surface."""

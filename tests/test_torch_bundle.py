@@ -19,7 +19,9 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SHARED
 
-pytestmark = [pytest.mark.slow, pytest.mark.blender]
+# not marked ``blender``: it drives other Blenders itself and need not run again inside each
+# one of the version matrix (tests/test_matrix.py)
+pytestmark = pytest.mark.slow
 
 REQUIRED = os.environ.get("SDF_RECON_REQUIRE_MATRIX") == "1"
 
