@@ -130,3 +130,28 @@ def test_the_command_line_turns_numpy_huge_page_advice_off_unless_told(given, ex
                          env=env, cwd=ROOT, check=True).stdout.splitlines()[-1]
     # _set_madvise_hugepage returns the setting it replaces: what numpy took from the variable
     assert out == f"{expect} {expect == '1'}"
+
+
+def _error_lines(text: str) -> list[str]:
+    import re
+
+    return [line for line in text.splitlines() if re.search(r"\bError\b|Traceback", line)]
+
+
+def test_a_small_demo_prints_no_error_that_is_not_one(tmp_path):
+    """The first headless render makes Blender's EGL backend print 'EGL Error (0x3009):
+    EGL_BAD_MATCH' three times on a machine without a GPU, though the render works."""
+    proc = run("demo", "--methods", "tangent", "--inputs", ROOT / "data" / "torus.pts",
+               "--resolution", 40, "--cell-size", 64, "--out", tmp_path / "demo", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "demo" / "comparison.png").stat().st_size > 2000
+    assert not _error_lines(proc.stderr), _error_lines(proc.stderr)
+
+
+@pytest.mark.slow
+def test_the_readme_demo_is_quiet(tmp_path):
+    """The README's first command, as a newcomer runs it: its stderr has no 'Error' line."""
+    proc = run("demo", "--out", tmp_path / "demo", timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not _error_lines(proc.stderr), _error_lines(proc.stderr)
+    assert (tmp_path / "demo" / "comparison.md").is_file()

@@ -179,3 +179,110 @@ def test_cli_evaluate_json_keys(shared_data, tmp_path):
                           capture_output=True, text=True, cwd=ROOT,
                           env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 1 and "sphere:cx,cy,cz,r" in proc.stderr
+
+
+def test_the_error_colours_have_a_key_in_the_result_panel(bpy_clean, shared_data):
+    """Evaluate paints the mesh blue (on the reference) through white (τ) to red (2τ and
+    more); the Result panel shows that key with the distances."""
+    bpy = bpy_clean
+    from test_ui_draw import draw
+
+    from blender_sdf_recon.blender import evaluate, pipeline
+    from blender_sdf_recon.core import metrics as M
+    from blender_sdf_recon.ui import panels
+
+    bpy.ops.sdf_recon.import_pts(filepath=str(shared_data("sphere.pts")))
+    st = bpy.context.scene.sdf_recon
+    st.resolution = 32
+    bpy.ops.sdf_recon.reconstruct()
+    result = bpy.context.active_object
+    log = draw(panels.SDF_RECON_PT_result, bpy.context)
+    assert not any(kind == "label" and "diagonal" in text for kind, text in log)
+    st.reference_kind, st.sphere_radius, st.metric_samples = "SPHERE", 1.0, 5000
+    st.tau_percent = 2.0
+    assert bpy.ops.sdf_recon.evaluate() == {"FINISHED"}
+    record = pipeline.result_record(result)
+    log = draw(panels.SDF_RECON_PT_result, bpy.context)
+    labels = [text for kind, text in log if kind == "label"]
+    assert "Colour: distance to reference" in labels
+    # 2 % τ: white at 2 %, red from 4 % of the diagonal on
+    assert "0% of diagonal" in labels and "2% of diagonal (τ)" in labels
+    assert "≥ 4% of diagonal" in labels
+    swatches = bpy.context.window_manager.sdf_recon_legend
+    assert [("prop", f"c{i}") in log for i in range(5)] == [True] * 5
+    # the swatches are the colours the mesh gets at those distances
+    scale = record["error_scale"]
+    for i, stop in enumerate(M.ERROR_LEGEND_STOPS):
+        want = M.error_colors(np.array([stop * scale]), scale)[0]
+        assert np.allclose(tuple(getattr(swatches, f"c{i}")), want, atol=1e-6)
+    colors = np.array([c.color[:] for c in result.data.color_attributes["error_color"].data])
+    errors = np.array([v.value for v in result.data.attributes["error"].data])
+    assert np.allclose(colors, M.error_colors(errors, scale), atol=1e-5)
+    assert evaluate.legend(record)[0][1] == tuple(swatches.c0)
+
+
+def test_the_comparison_draws_evaluated_results_in_their_error_colours_with_the_key(
+        bpy_clean, shared_data, tmp_path):
+    bpy = bpy_clean
+    from PIL import Image
+
+    from blender_sdf_recon.blender import figure
+
+    bpy.ops.sdf_recon.import_pts(filepath=str(shared_data("sphere.pts")))
+    st = bpy.context.scene.sdf_recon
+    st.resolution = 24
+    bpy.ops.sdf_recon.reconstruct()
+    points, result = bpy.data.objects["sphere"], bpy.data.objects["sphere_tangent"]
+    plain = figure.figure_from_objects([points], [result], tmp_path / "plain.png", cell_size=96)
+    st.reference_kind, st.sphere_radius, st.metric_samples = "SPHERE", 0.9, 5000
+    bpy.context.view_layer.objects.active = result
+    assert bpy.ops.sdf_recon.evaluate() == {"FINISHED"}
+    coloured = figure.figure_from_objects([points], [result], tmp_path / "colour.png",
+                                          cell_size=96)
+    a = np.asarray(Image.open(plain.png).convert("RGB")).astype(int)
+    b = np.asarray(Image.open(coloured.png).convert("RGB")).astype(int)
+    assert b.shape[0] > a.shape[0] and b.shape[1] == a.shape[1]  # the key under the grid
+    x0, y0, x1, y1 = coloured.boxes[0][1]
+    cell_a = a[y0:y1, x0:x1].reshape(-1, 3)
+    cell_b = b[y0:y1, x0:x1].reshape(-1, 3)
+    reddish = lambda px: ((px[:, 0] - px[:, 2]) > 60).sum()  # noqa: E731
+    # a reference 10 % smaller: the surface is past 2τ from it, so red shows
+    assert reddish(cell_b) > 50 and reddish(cell_a) == 0
+    key = b[a.shape[0]:]  # the legend: blue through white to red
+    assert ((key[:, :, 2] - key[:, :, 0]) > 60).any() and ((key[:, :, 0] - key[:, :, 2]) > 60
+                                                          ).any()
+    assert sorted(o.name for o in bpy.data.objects) == ["sphere", "sphere_tangent"]
+
+
+def test_the_comparison_renders_a_cell_per_step_and_a_stop_leaves_nothing(bpy_clean,
+                                                                          shared_data,
+                                                                          tmp_path):
+    """What the modal Render Comparison drives from its timer: one cell per step, and
+    closing the steps part-way (ESC) removes the figure's scene and objects."""
+    bpy = bpy_clean
+    from blender_sdf_recon.blender import figure
+
+    bpy.ops.sdf_recon.import_pts(filepath=str(shared_data("sphere.pts")))
+    bpy.context.scene.sdf_recon.resolution = 24
+    bpy.ops.sdf_recon.reconstruct()
+    before = (sorted(o.name for o in bpy.data.objects), len(bpy.data.scenes),
+              len(bpy.data.meshes), len(bpy.data.collections))
+    steps = figure.figure_from_objects_steps([bpy.data.objects["sphere"]],
+                                             [bpy.data.objects["sphere_tangent"]],
+                                             tmp_path / "c.png", cell_size=64)
+    seen = [next(steps)]
+    assert seen == [(0, 2)] and len(bpy.data.scenes) == before[1] + 1
+    steps.close()
+    after = (sorted(o.name for o in bpy.data.objects), len(bpy.data.scenes),
+             len(bpy.data.meshes), len(bpy.data.collections))
+    assert after == before and not (tmp_path / "c.png").exists()
+    steps = figure.figure_from_objects_steps([bpy.data.objects["sphere"]],
+                                             [bpy.data.objects["sphere_tangent"]],
+                                             tmp_path / "c.png", cell_size=64)
+    progress = []
+    try:
+        while True:
+            progress.append(next(steps))
+    except StopIteration as stop:
+        out = stop.value
+    assert progress == [(0, 2), (1, 2)] and out.png.exists()

@@ -86,7 +86,8 @@ def apply_evaluation(obj, output: dict, reference_label: str) -> None:
     attr = mesh.attributes.new(ERROR_ATTRIBUTE, "FLOAT", "POINT")
     attr.data.foreach_set("value", errors)
     m = output["metrics"]
-    colors = M.error_colors(errors, scale=2.0 * m["tau"])
+    scale = error_scale(m)
+    colors = M.error_colors(errors, scale=scale)
     col = mesh.color_attributes.get(COLOR_ATTRIBUTE)
     if col is not None:
         mesh.color_attributes.remove(col)
@@ -98,7 +99,35 @@ def apply_evaluation(obj, output: dict, reference_label: str) -> None:
     record["metrics"] = {k: v for k, v in m.items()}
     record.pop("metrics_cleared", None)
     record["reference"] = reference_label
+    # the key to the colours: the distance at which they turn fully red, and the diagonal
+    # the percentages of the legend are of
+    record["error_scale"] = scale
+    record["error_scale_rel"] = 2.0 * m["tau_rel"]
     objects.store_json(obj, pipeline.RESULT_KEY, record)
+
+
+def error_scale(metrics: dict) -> float:
+    """The distance at which the error colours are fully red: twice the F-score's τ (white is
+    τ, the F-score's own threshold)."""
+    return 2.0 * float(metrics["tau"])
+
+
+def legend(record: dict) -> list[tuple[str, tuple]]:
+    """[(label, rgba)] of the error colours of an evaluated result: '0', '0.5 τ', …, '≥ 2 τ'
+    with the distances in percent of the reference's diagonal; [] when not evaluated."""
+    scale_rel = record.get("error_scale_rel")
+    if not record.get("metrics") or scale_rel is None:
+        return []
+    rows = []
+    for (distance, color), stop in zip(M.error_legend(float(scale_rel)), M.ERROR_LEGEND_STOPS,
+                                       strict=True):
+        text = f"{100 * distance:.3g}% of diagonal"
+        if stop == 1.0:
+            text = "≥ " + text
+        elif stop == 0.5:
+            text += " (τ)"
+        rows.append((text, color))
+    return rows
 
 
 def show_error_colors(context) -> None:

@@ -111,11 +111,36 @@ def _reference_mesh(ref):
     return ref
 
 
+def error_legend(scale_rel: float) -> dict:
+    """The figure's key to the error colours of results evaluated with colours up to
+    ``scale_rel`` (a fraction of the reference's diagonal)."""
+    t = np.linspace(0.0, 1.0, 256)
+    colors = np.round(255 * M.error_colors(t, 1.0)[:, :3]).astype(int)
+    pct = 100 * scale_rel
+    # ASCII only: Pillow's default font has no "≥" or "τ"
+    return {"title": ["Error: distance to the reference, % of its bounding-box diagonal",
+                      "Distance to reference, % of diagonal", "Error, % of diagonal"],
+            "colors": colors,
+            "ticks": [(0.0, "0"), (0.5, f"{pct / 2:.3g}% (tau)"), (1.0, f">= {pct:.3g}%")]}
+
+
 def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
-                cell_size=400, caption_of=None, tables: bool = True) -> FigureOutput:
+                cell_size=400, caption_of=None, tables: bool = True,
+                legend: dict | None = None) -> FigureOutput:
+    """Build the Blender objects for ``rows``, render, clean up and write the tables: see
+    :func:`render_rows_steps`."""
+    return render.drain(render_rows_steps(rows, methods, out, engine, cell_size, caption_of,
+                                          tables, legend))
+
+
+def render_rows_steps(rows: list[FigureRow], methods, out, engine="WORKBENCH",
+                      cell_size=400, caption_of=None, tables: bool = True,
+                      legend: dict | None = None, render_cell=render.render_blocking):
     """Build the Blender objects for ``rows``, render, clean up, write the tables (unless
     ``tables`` is False). ``caption_of(metrics, seconds, faces)`` writes a result's caption
-    (default :func:`caption`, which needs :func:`..core.metrics.evaluate`'s keys)."""
+    (default :func:`caption`, which needs :func:`..core.metrics.evaluate`'s keys). Results
+    with colours in ``row.colors`` are drawn with them, and ``legend`` (:func:`error_legend`)
+    is drawn under the grid."""
     caption_of = caption_of or caption
     out = Path(out)
     has_ref = any(r.reference is not None for r in rows)
@@ -146,7 +171,11 @@ def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                 obj = objects.insert_mesh(f"fig_{method}_{r}", mesh, collection=_holding())
                 render.assign_material(obj, render.mesh_material())
                 made.append(obj)
-                cells.append(render.Cell([obj], caption_of(m, seconds, mesh.num_faces)))
+                colors = row.colors.get(method)
+                if colors is not None and len(colors) == mesh.num_vertices:
+                    render.add_vertex_colors(obj, colors)
+                cells.append(render.Cell([obj], caption_of(m, seconds, mesh.num_faces),
+                                         vertex_colors=colors is not None))
             if has_ref:
                 if row.reference is not None:
                     obj = objects.insert_mesh(f"fig_reference_{r}", _reference_mesh(
@@ -158,8 +187,9 @@ def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                     cells.append(render.Cell([], "no reference"))
             spec_rows.append(render.Row(row.label, cells, row.points, row.up))
         spec = render.FigureSpec(titles, spec_rows, cell_size=cell_size,
-                                 engine="CYCLES" if engine.upper() == "CYCLES" else "WORKBENCH")
-        png, boxes = render.render_figure(spec, out)
+                                 engine="CYCLES" if engine.upper() == "CYCLES" else "WORKBENCH",
+                                 extra={"legend": legend} if legend else {})
+        png, boxes = yield from render.render_figure_steps(spec, out, render_cell)
     finally:
         for obj in made:
             data = obj.data
@@ -228,8 +258,19 @@ def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
     """Render the comparison of objects already in the scene (world space; no reconstruction).
 
     Rows: the points objects; columns: each method found among ``result_objs`` whose record
-    names that points object as its source. Metrics come from the results' records.
+    names that points object as its source. Metrics come from the results' records, and
+    results evaluated with error colours are drawn with them, with the key under the grid.
     """
+    return render.drain(figure_from_objects_steps(point_objs, result_objs, out, engine,
+                                                  cell_size))
+
+
+def figure_from_objects_steps(point_objs, result_objs, out, engine="WORKBENCH", cell_size=400,
+                              render_cell=render.render_blocking):
+    """:func:`figure_from_objects` as steps: yields (cells done, cells in all) between cells
+    (and while ``render_cell`` renders), returns the FigureOutput; closing it part-way
+    removes everything the figure made. The modal Render Comparison drives it from a timer
+    with :func:`render.render_in_job`, so Blender's render job draws while the UI works."""
     if not point_objs:
         raise core.SDFReconError("select the point objects (and their results) to compare.")
     methods = []
@@ -243,6 +284,7 @@ def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
             methods.append(method)
         by_source.setdefault(rec.get("source_object"), {})[method] = (obj, rec)
     rows = []
+    scales = set()
     for pobj in point_objs:
         pts, normals = objects.read_points(pobj, world=True)
         if normals is None:
@@ -258,5 +300,29 @@ def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
             seconds, _ = pipeline.mesh_seconds(rec)
             row.results.append((method, objects.read_mesh(obj, world=True), seconds or 0.0,
                                 rec.get("metrics")))
+            colors = _error_colors(obj, rec)
+            if colors is not None:
+                row.colors[method] = colors
+                scales.add(round(float(rec["error_scale_rel"]), 12))
         rows.append(row)
-    return render_rows(rows, methods, out, engine=engine, cell_size=cell_size)
+    # one key for the figure: its results were evaluated with the same τ (else none is drawn
+    # and each result is drawn with its material)
+    legend = error_legend(scales.pop()) if len(scales) == 1 else None
+    if legend is None:
+        for row in rows:
+            row.colors.clear()
+    return (yield from render_rows_steps(rows, methods, out, engine=engine,
+                                         cell_size=cell_size, legend=legend,
+                                         render_cell=render_cell))
+
+
+def _error_colors(obj, record):
+    """(V, 4) error colours Evaluate painted on ``obj`` (per vertex of its mesh), or None."""
+    from .evaluate import COLOR_ATTRIBUTE
+
+    attr = obj.data.color_attributes.get(COLOR_ATTRIBUTE)
+    if attr is None or record.get("error_scale_rel") is None or attr.domain != "POINT":
+        return None
+    colors = np.empty(len(obj.data.vertices) * 4, dtype=np.float32)
+    attr.data.foreach_get("color", colors)
+    return colors.reshape(-1, 4)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -46,12 +47,47 @@ def _render_log_muted():
         os.close(saved)
 
 
+#: what Blender's EGL backend prints (three times, from C) while it tries surface
+#: configurations for the first headless render on a machine without a GPU; the render then
+#: succeeds, so these lines are not errors a user should see
+_EGL_NOISE = re.compile(rb"^EGL Error \(0x3009\): EGL_BAD_MATCH")
+
+
+@contextlib.contextmanager
+def _gpu_noise_filtered():
+    """Headless, pass what a render prints on stderr (file descriptor 2, where C code
+    writes) through, except :data:`_EGL_NOISE`; in the UI nothing is changed."""
+    if not bpy.app.background:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            caught.seek(0)
+            for line in caught.read().splitlines(keepends=True):
+                if not _EGL_NOISE.match(line):
+                    os.write(2, line)
+
+
 @dataclass
 class Cell:
     """One image of the grid: the objects to show and the caption under them."""
 
     objects: list
     caption: str = ""
+    #: draw the objects with their colour attribute (:data:`COLOR_ATTRIBUTE`), not materials
+    vertex_colors: bool = False
+
+
+#: the colour attribute a figure's object is drawn with when its cell asks for vertex colours
+COLOR_ATTRIBUTE = "sdf_fig_color"
 
 
 @dataclass
@@ -88,6 +124,36 @@ def points_material():
 
 def reference_material():
     return _material("SDF Recon Reference", REFERENCE_COLOR)
+
+
+def vertex_color_material():
+    """A material showing :data:`COLOR_ATTRIBUTE` (Cycles; Workbench reads the attribute
+    itself when the cell switches its shading to it)."""
+    name = "SDF Recon Vertex Colours"
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(name)
+    tree = compat.material_node_tree(mat)
+    bsdf = next((n for n in tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
+    if bsdf is None:
+        bsdf = tree.nodes.new("ShaderNodeBsdfPrincipled")
+        out = next((n for n in tree.nodes if n.type == "OUTPUT_MATERIAL"), None) or \
+            tree.nodes.new("ShaderNodeOutputMaterial")
+        tree.links.new(bsdf.outputs[0], out.inputs[0])
+    attr = tree.nodes.new("ShaderNodeVertexColor")
+    attr.layer_name = COLOR_ATTRIBUTE
+    tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def add_vertex_colors(obj, colors) -> None:
+    """Give a figure object the per-vertex RGBA ``colors`` to be drawn with."""
+    mesh = obj.data
+    attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", np.asarray(colors, dtype=np.float32).ravel())
+    mesh.color_attributes.active_color = attr
+    assign_material(obj, vertex_color_material())
 
 
 def assign_material(obj, mat) -> None:
@@ -174,9 +240,53 @@ def _add_light(scene, center, radius, up_axis):
     return light
 
 
+def drain(steps):
+    """Run a step generator (``*_steps``) to its end on this thread; its return value."""
+    try:
+        while True:
+            next(steps)
+    except StopIteration as stop:
+        return stop.value
+
+
+def render_blocking(scene, path: Path):
+    """Render ``scene`` to ``path`` on this thread (a step generator that never yields)."""
+    with bpy.context.temp_override(scene=scene), _render_log_muted(), _gpu_noise_filtered():
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+    return
+    yield  # noqa: B901  (a generator like render_in_job)
+
+
+def render_in_job(scene, path: Path):
+    """Render ``scene`` to ``path`` with Blender's own render job, which draws in a thread of
+    its own while the UI stays usable; yields until it has finished (call from a modal
+    operator's timer). Falls back to :func:`render_blocking` where the job cannot start."""
+    try:
+        with bpy.context.temp_override(scene=scene):
+            started = bpy.ops.render.render("INVOKE_DEFAULT", write_still=True,
+                                            scene=scene.name)
+    except RuntimeError:
+        started = set()
+    if "RUNNING_MODAL" not in started:
+        yield from render_blocking(scene, path)
+        return
+    yield
+    while bpy.app.is_job_running("RENDER"):
+        yield
+
+
 def render_cells(spec: FigureSpec, out_dir: Path) -> list[list[Path]]:
     """Render every cell to a transparent PNG; returns their paths, row by row."""
+    return drain(render_cells_steps(spec, out_dir))
+
+
+def render_cells_steps(spec: FigureSpec, out_dir: Path, render_cell=render_blocking):
+    """:func:`render_cells` one cell at a time: yields (cells done, cells in all) before each
+    cell, and whatever ``render_cell(scene, path)`` (a step generator) yields while it
+    renders; returns the paths. Closing it part-way removes the figure's scene too."""
     scene, cam = _setup_scene(spec)
+    total = sum(len(row.cells) for row in spec.rows)
+    done = 0
     made = [scene, cam.data, cam]
     paths = []
     try:
@@ -211,12 +321,16 @@ def render_cells(spec: FigureSpec, out_dir: Path) -> list[list[Path]]:
             if spec.engine == "CYCLES":
                 light = _add_light(scene, center, radius, row.up)
             row_paths = []
-            for c, _cell in enumerate(row.cells):
+            for c, cell in enumerate(row.cells):
                 show_only(collections[r][c])
+                if spec.engine != "CYCLES":
+                    scene.display.shading.color_type = "VERTEX" if cell.vertex_colors else \
+                        "MATERIAL"
                 path = out_dir / f"cell_{r}_{c}.png"
                 scene.render.filepath = str(path)
-                with bpy.context.temp_override(scene=scene), _render_log_muted():
-                    bpy.ops.render.render(write_still=True, scene=scene.name)
+                yield done, total
+                yield from render_cell(scene, path)
+                done += 1
                 row_paths.append(path)
             if light is not None:
                 data = light.data
@@ -249,7 +363,9 @@ def compose(spec: FigureSpec, cell_paths: list[list[Path]], out: Path) -> tuple[
     label_w = max(60, size // 3)
     cols = len(spec.titles)
     width = label_w + cols * size
-    height = title_h + len(spec.rows) * (size + caption_h)
+    legend = spec.extra.get("legend")
+    legend_h = max(40, size // 7) if legend else 0
+    height = title_h + len(spec.rows) * (size + caption_h) + legend_h
     canvas = Image.new("RGB", (width, height), BACKGROUND)
     draw = ImageDraw.Draw(canvas)
     title_font = _font(ImageFont, max(12, size // 18))
@@ -274,9 +390,37 @@ def compose(spec: FigureSpec, cell_paths: list[list[Path]], out: Path) -> tuple[
                 draw.multiline_text((x0 + size // 2, y0 + size + 3), cell.caption,
                                     fill=(40, 40, 40), font=cap_font, anchor="ma",
                                     align="center", spacing=2)
+    if legend:
+        _draw_legend(draw, legend, label_w, height - legend_h, min(width - label_w - 16,
+                                                                  3 * size), legend_h,
+                     cap_font)
     out.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(out)
     return out, boxes
+
+
+def _draw_legend(draw, legend: dict, x0: int, y0: int, width: int, height: int, font) -> None:
+    """The key to the error colours: a bar from blue (on the reference) through white (τ) to
+    red (2τ and more), with its distances under it. ``legend``: {"title", "colors": (n, 3)
+    0..255 along the bar, "ticks": [(fraction, text)]}; "title" may be a list, longest first:
+    the first that fits is drawn."""
+    colors = legend["colors"]
+    bar_h = max(8, height // 4)
+    top = y0 + 4
+    titles = legend["title"] if isinstance(legend["title"], list) else [legend["title"]]
+    title = next((t for t in titles if draw.textlength(t, font=font) <= width), titles[-1])
+    draw.text((x0, top), title, fill=(40, 40, 40), font=font, anchor="la")
+    bar_top = top + max(12, height // 3)
+    n = len(colors)
+    for i in range(width):
+        r, g, b = (int(v) for v in colors[min(n - 1, i * n // width)])
+        draw.line([(x0 + i, bar_top), (x0 + i, bar_top + bar_h)], fill=(r, g, b))
+    draw.rectangle([x0, bar_top, x0 + width, bar_top + bar_h], outline=(90, 90, 90))
+    for fraction, text in legend["ticks"]:
+        x = x0 + int(round(fraction * width))
+        draw.line([(x, bar_top + bar_h), (x, bar_top + bar_h + 3)], fill=(40, 40, 40))
+        anchor = "la" if fraction <= 0 else ("ra" if fraction >= 1 else "ma")
+        draw.text((x, bar_top + bar_h + 4), text, fill=(40, 40, 40), font=font, anchor=anchor)
 
 
 def _font(ImageFont, px):
@@ -288,7 +432,12 @@ def _font(ImageFont, px):
 
 def render_figure(spec: FigureSpec, out) -> tuple[Path, list]:
     """Render and compose; returns the PNG path and the cells' boxes."""
+    return drain(render_figure_steps(spec, out))
+
+
+def render_figure_steps(spec: FigureSpec, out, render_cell=render_blocking):
+    """:func:`render_figure` as steps (see :func:`render_cells_steps`)."""
     out = Path(out)
     with tempfile.TemporaryDirectory(prefix="sdf_recon_fig_") as tmp:
-        cells = render_cells(spec, Path(tmp))
+        cells = yield from render_cells_steps(spec, Path(tmp), render_cell)
         return compose(spec, cells, out)

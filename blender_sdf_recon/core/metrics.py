@@ -216,6 +216,19 @@ def vertex_errors(mesh: Mesh, reference) -> np.ndarray:
     return as_surface(reference).distance(mesh.vertices)[0]
 
 
+#: the stops of the error colour scale, as fractions of its top: blue, white at half, red
+ERROR_LEGEND_STOPS = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def error_legend(scale: float, stops=ERROR_LEGEND_STOPS) -> list[tuple[float, tuple]]:
+    """[(distance, (r, g, b, a))] of :func:`error_colors` at ``stops`` of ``scale`` (the last
+    colour stands for that distance and more): the key to the colours."""
+    distances = np.asarray(stops, dtype=np.float64) * scale
+    colors = error_colors(distances, scale)
+    return [(float(d), tuple(float(v) for v in c)) for d, c in zip(distances, colors,
+                                                                   strict=True)]
+
+
 def error_colors(errors: np.ndarray, scale: float) -> np.ndarray:
     """RGBA (N, 4) float colours: blue (0) through white (scale/2) to red (>= scale)."""
     t = np.clip(np.asarray(errors, dtype=np.float64) / max(scale, 1e-300), 0.0, 1.0)

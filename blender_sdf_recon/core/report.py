@@ -27,6 +27,9 @@ class FigureRow:
     results: list = field(default_factory=list)  # (method, Mesh, seconds, metrics or None)
     reference: object = None  # Mesh, Sphere or None
     reference_label: str = ""
+    #: method -> (V, 4) vertex colours a result is drawn with instead of its material (its
+    #: error colours after Evaluate)
+    colors: dict = field(default_factory=dict)
 
 
 def run_methods(row: FigureRow, methods, settings_for, samples: int = 100_000,

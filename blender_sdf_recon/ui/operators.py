@@ -181,6 +181,13 @@ def release_all(window_manager) -> None:
         except (ReferenceError, RuntimeError, AttributeError):
             pass
     _RUNNING.clear()
+    for cleanup in list(_CLEANUPS.values()):
+        cleanup()
+    _CLEANUPS.clear()
+
+
+#: what main-thread modal jobs (Render Comparison) must undo when the add-on is disabled
+_CLEANUPS: dict = {}
 
 
 class _ModalJob:
@@ -471,9 +478,15 @@ class SDF_RECON_OT_use_result_settings(bpy.types.Operator):
         return {"FINISHED"}
 
 
+#: the Render Comparison running in the UI: {"done", "total", "cancel", "path"} (the panel
+#: draws its progress; Cancel sets "cancel")
+FIGURE_JOB: dict = {}
+
+
 class SDF_RECON_OT_render_comparison(bpy.types.Operator):
     """Render a side-by-side figure of the selected point objects and their reconstructions,
-    captioned with their metrics, plus CSV and Markdown tables beside it"""
+    captioned with their metrics, plus CSV and Markdown tables beside it. From the UI it
+    renders cell by cell with Blender's render job (progress in the panel, ESC cancels)"""
 
     bl_idname = "sdf_recon.render_comparison"
     bl_label = "Render Comparison"
@@ -483,17 +496,22 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
                              description="PNG to write; empty: next to the .blend (or the temp "
                                          "folder)")
 
+    _steps = None
+    _timer = None
+    _display = None
+
     @classmethod
     def poll(cls, context):
+        if FIGURE_JOB:
+            cls.poll_message_set("A comparison is being rendered")
+            return False
         if not context.selected_objects:
             cls.poll_message_set("Select point objects and their results")
             return False
         return True
 
-    def execute(self, context):
+    def _inputs(self, context):
         import tempfile
-
-        from ..blender import figure
 
         st = context.scene.sdf_recon
         path = self.filepath or st.figure_path
@@ -509,15 +527,118 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
         points = [o for o in selected if o not in results]
         points += [bpy.data.objects[n] for n in sources if n in bpy.data.objects
                    and bpy.data.objects[n] not in points]
-        try:
-            out = figure.figure_from_objects(points, results, path, engine=st.figure_engine,
-                                             cell_size=st.figure_cell_size)
-        except SDFReconError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        return points, results, path, st.figure_engine, st.figure_cell_size
+
+    def _done(self, out):
         image = bpy.data.images.load(str(out.png), check_existing=True)
         image.reload()
         self.report({"INFO"}, f"Wrote {out.png} (and {out.markdown.name}, {out.csv.name})")
+        return {"FINISHED"}
+
+    def execute(self, context):
+        from ..blender import figure
+
+        points, results, path, engine, cell_size = self._inputs(context)
+        try:
+            out = figure.figure_from_objects(points, results, path, engine=engine,
+                                             cell_size=cell_size)
+        except SDFReconError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self._done(out)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        from ..blender import figure, render
+
+        points, results, path, engine, cell_size = self._inputs(context)
+        if not points:
+            self.report({"ERROR"}, "Select the point objects (and their results) to compare")
+            return {"CANCELLED"}
+        self._steps = figure.figure_from_objects_steps(points, results, path, engine=engine,
+                                                       cell_size=cell_size,
+                                                       render_cell=render.render_in_job)
+        # Blender's render job shows its image in a new window unless told not to: keep the
+        # user's layout, and put their choice back at the end (every exit path)
+        view = context.preferences.view
+        self._display = view.render_display_type
+        view.render_display_type = "NONE"
+        FIGURE_JOB.update(done=0, total=0, cancel=False, path=path)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        _CLEANUPS[id(self)] = lambda: self._end(bpy.context)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            FIGURE_JOB["cancel"] = True
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if FIGURE_JOB.get("cancel") and not bpy.app.is_job_running("RENDER"):
+            self._end(context)
+            self.report({"INFO"}, "Render Comparison cancelled")
+            return {"CANCELLED"}
+        try:
+            step = next(self._steps)
+        except StopIteration as stop:
+            self._steps = None
+            self._end(context)
+            return self._done(stop.value)
+        except SDFReconError as exc:
+            self._steps = None
+            self._end(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if step is not None:
+            done, total = step
+            if (done, total) != (FIGURE_JOB.get("done"), FIGURE_JOB.get("total")):
+                FIGURE_JOB.update(done=done, total=total)
+                context.workspace.status_text_set(
+                    f"SDF Recon: rendering the comparison, cell {done + 1} of {total}  "
+                    "(ESC to cancel)")
+                _redraw(context)
+        return {"PASS_THROUGH"}
+
+    def cancel(self, context):
+        self._end(context)
+
+    def _end(self, context):
+        _CLEANUPS.pop(id(self), None)
+        if self._steps is not None:
+            self._steps.close()  # removes the figure's scene and objects
+            self._steps = None
+        if self._timer is not None:
+            try:
+                context.window_manager.event_timer_remove(self._timer)
+            except (ReferenceError, RuntimeError, ValueError):
+                pass
+            self._timer = None
+        if self._display is not None:
+            context.preferences.view.render_display_type = self._display
+            self._display = None
+        FIGURE_JOB.clear()
+        try:
+            context.workspace.status_text_set(None)
+        except (AttributeError, RuntimeError):
+            pass
+        _redraw(context, viewport=True)
+
+
+class SDF_RECON_OT_cancel_comparison(bpy.types.Operator):
+    """Stop the Render Comparison that is running (after the cell being rendered)"""
+
+    bl_idname = "sdf_recon.cancel_comparison"
+    bl_label = "Cancel Comparison"
+    bl_options = {"INTERNAL"}
+
+    def execute(self, context):
+        if not FIGURE_JOB:
+            self.report({"WARNING"}, "Nothing is being rendered")
+            return {"CANCELLED"}
+        FIGURE_JOB["cancel"] = True
         return {"FINISHED"}
 
 
@@ -701,6 +822,7 @@ class SDF_RECON_FH_pts(bpy.types.FileHandler):
 CLASSES = [SDF_RECON_OT_import_pts, SDF_RECON_OT_export_pts, SDF_RECON_OT_reconstruct,
            SDF_RECON_OT_remesh, SDF_RECON_OT_estimate_normals, SDF_RECON_OT_repair_normals,
            SDF_RECON_OT_evaluate, SDF_RECON_OT_use_result_settings,
-           SDF_RECON_OT_render_comparison, SDF_RECON_OT_cancel, SDF_RECON_OT_space_collection,
+           SDF_RECON_OT_render_comparison, SDF_RECON_OT_cancel_comparison, SDF_RECON_OT_cancel,
+           SDF_RECON_OT_space_collection,
            SDF_RECON_OT_space_train, SDF_RECON_OT_space_interpolate,
            SDF_RECON_OT_space_generate, SDF_RECON_FH_pts]

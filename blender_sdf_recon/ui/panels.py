@@ -203,6 +203,7 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
             box.label(text=f"Against {rec.get('reference', 'reference')}:")
             for line in _metric_lines(metrics):
                 box.label(text=line)
+            draw_legend(layout, context, rec)
         elif rec.get("metrics_cleared"):
             layout.label(text="Re-meshed: Evaluate again", icon="INFO")
         layout.operator(operators.SDF_RECON_OT_use_result_settings.bl_idname, icon="PRESET")
@@ -236,7 +237,33 @@ class SDF_RECON_PT_evaluate(_SubPanel, bpy.types.Panel):
         layout.prop(st, "figure_path")
         layout.prop(st, "figure_engine")
         layout.prop(st, "figure_cell_size")
-        layout.operator(operators.SDF_RECON_OT_render_comparison.bl_idname, icon="RENDER_STILL")
+        fig = operators.FIGURE_JOB
+        if fig:
+            col = layout.column(align=True)
+            total = max(fig.get("total", 0), 1)
+            col.progress(factor=fig.get("done", 0) / total, type="BAR",
+                         text=f"Rendering cell {fig.get('done', 0) + 1} of {total}")
+            col.operator(operators.SDF_RECON_OT_cancel_comparison.bl_idname, text="Cancel",
+                         icon="CANCEL")
+        else:
+            layout.operator(operators.SDF_RECON_OT_render_comparison.bl_idname,
+                            icon="RENDER_STILL")
+
+
+def draw_legend(layout, context, record: dict) -> None:
+    """The key to the error colours Evaluate paints: a swatch per stop and its distance."""
+    from ..blender import evaluate
+
+    rows = evaluate.legend(record)
+    if not rows:
+        return
+    box = layout.box()
+    box.label(text="Colour: distance to reference", icon="COLOR")
+    swatches = context.window_manager.sdf_recon_legend
+    for i, (text, _color) in enumerate(rows):
+        row = box.row(align=True)
+        row.prop(swatches, f"c{i}", text="")
+        row.label(text=text)
 
 
 def cleaning_lines(report: dict) -> list[str]:

@@ -18,6 +18,7 @@ from bpy.props import (
 
 from ..core import methods
 from ..core import settings as S
+from ..core.metrics import ERROR_LEGEND_STOPS, error_legend
 
 _INT32 = 2**31 - 1
 _applying_preset = False
@@ -226,6 +227,20 @@ _top.update({
 })
 
 
+def _legend_color(stop: float):
+    color = error_legend(1.0, (stop,))[0][1]
+    return lambda self: color
+
+
+#: the swatches of the error-colour key (read-only: each shows its fixed colour)
+SDF_RECON_PG_legend = type("SDF_RECON_PG_legend", (bpy.types.PropertyGroup,), {
+    "__annotations__": {
+        f"c{i}": FloatVectorProperty(name=f"Error colour {i}", subtype="COLOR", size=4,
+                                     get=_legend_color(stop), min=0.0, max=1.0)
+        for i, stop in enumerate(ERROR_LEGEND_STOPS)},
+    "__module__": __name__})
+
+
 def build_classes() -> list:
     """The PropertyGroup classes, made from the method registry as it is now: one group per
     method with settings, and ``SDF_RECON_PG_settings`` (the common fields, a pointer per
@@ -238,7 +253,7 @@ def build_classes() -> list:
     annotations.update(_top)
     settings = type("SDF_RECON_PG_settings", (bpy.types.PropertyGroup,),
                     {"__annotations__": annotations, "__module__": __name__})
-    return [*groups, settings]
+    return [SDF_RECON_PG_legend, *groups, settings]
 
 
 #: the classes of the current registration (``registration.register`` rebuilds them)
@@ -301,8 +316,10 @@ def props_from_settings(pg, settings: S.ReconstructionSettings) -> None:
 
 def register_properties():
     bpy.types.Scene.sdf_recon = PointerProperty(type=CLASSES[-1])
+    bpy.types.WindowManager.sdf_recon_legend = PointerProperty(type=SDF_RECON_PG_legend)
 
 
 def unregister_properties():
+    del bpy.types.WindowManager.sdf_recon_legend
     del bpy.types.Scene.sdf_recon
 
