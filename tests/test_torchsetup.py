@@ -314,6 +314,10 @@ def test_pip_failures_become_one_line():
              "ERROR: No matching distribution found for torch==2.13.0"]
     assert T.explain_failure(lines, ["torch==2.13.0"], "https://download.pytorch.org/whl/cpu") \
         .startswith("could not reach download.pytorch.org")
+    lines = ["Could not fetch URL https://pypi.org/simple/filelock/: There was a problem "
+             "confirming the ssl certificate: [SSL: CERTIFICATE_VERIFY_FAILED] certificate "
+             "verify failed", "ERROR: No matching distribution found for filelock (from torch)"]
+    assert "pypi.org's certificate is not trusted" in T.explain_failure(lines, ["x.whl"], None)
 
 
 def test_the_builds_offered_per_platform():
@@ -324,3 +328,31 @@ def test_the_builds_offered_per_platform():
     assert T.builds("windows-x64")[0].index_url is None
     assert [b.id for b in T.builds("macos-arm64")] == ["cpu"]
     assert T.builds("macos-x64") == [] and "Intel Macs" in T.no_build_reason("macos-x64")
+
+
+def test_triton_can_be_hidden_and_shown_again(tmp_path, monkeypatch):
+    """Inside Blender a CUDA build's triton would load a second LLVM and abort Blender."""
+    import importlib
+
+    hidden_before = any(isinstance(f, T._NoTriton) for f in sys.meta_path)
+    T.unhide_triton()  # the add-on, registered by other tests, hides it
+
+    (tmp_path / "triton").mkdir()
+    (tmp_path / "triton" / "__init__.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "triton", raising=False)
+    importlib.invalidate_caches()
+    assert importlib.util.find_spec("triton") is not None
+    T.hide_triton()
+    T.hide_triton()  # twice is once
+    try:
+        with pytest.raises(ModuleNotFoundError, match="triton"):
+            import triton  # noqa: F401
+        assert sum(isinstance(f, T._NoTriton) for f in sys.meta_path) == 1
+    finally:
+        T.unhide_triton()
+    sys.modules.pop("triton", None)
+    assert importlib.import_module("triton").__file__.startswith(str(tmp_path))
+    sys.modules.pop("triton", None)
+    if hidden_before:
+        T.hide_triton()

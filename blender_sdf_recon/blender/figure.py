@@ -268,9 +268,14 @@ def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
 def figure_from_objects_steps(point_objs, result_objs, out, engine="WORKBENCH", cell_size=400,
                               render_cell=render.render_blocking):
     """:func:`figure_from_objects` as steps: yields (cells done, cells in all) between cells
-    (and while ``render_cell`` renders), returns the FigureOutput; closing it part-way
-    removes everything the figure made. The modal Render Comparison drives it from a timer
-    with :func:`render.render_in_job`, so Blender's render job draws while the UI works."""
+    (and whatever ``render_cell`` yields while it renders), returns the FigureOutput; closing
+    it part-way removes everything the figure made. The modal Render Comparison drives it
+    from a timer, one cell per tick, so the UI runs between cells.
+
+    Blender's own render job (``render.render('INVOKE_DEFAULT')``), which would draw in a
+    thread, is not used: under software OpenGL on X (Debian's 4.3 under Xvfb, the
+    real-window test) its Workbench job failed with GLXBadContext and never ended, and its
+    Cycles job deadlocked the UI thread in Xlib on the second cell of one run in two."""
     if not point_objs:
         raise core.SDFReconError("select the point objects (and their results) to compare.")
     methods = []

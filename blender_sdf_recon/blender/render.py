@@ -254,25 +254,7 @@ def render_blocking(scene, path: Path):
     with bpy.context.temp_override(scene=scene), _render_log_muted(), _gpu_noise_filtered():
         bpy.ops.render.render(write_still=True, scene=scene.name)
     return
-    yield  # noqa: B901  (a generator like render_in_job)
-
-
-def render_in_job(scene, path: Path):
-    """Render ``scene`` to ``path`` with Blender's own render job, which draws in a thread of
-    its own while the UI stays usable; yields until it has finished (call from a modal
-    operator's timer). Falls back to :func:`render_blocking` where the job cannot start."""
-    try:
-        with bpy.context.temp_override(scene=scene):
-            started = bpy.ops.render.render("INVOKE_DEFAULT", write_still=True,
-                                            scene=scene.name)
-    except RuntimeError:
-        started = set()
-    if "RUNNING_MODAL" not in started:
-        yield from render_blocking(scene, path)
-        return
-    yield
-    while bpy.app.is_job_running("RENDER"):
-        yield
+    yield  # noqa: B901  (a step generator: render_cells_steps yields from it)
 
 
 def render_cells(spec: FigureSpec, out_dir: Path) -> list[list[Path]]:

@@ -61,13 +61,20 @@ def pip_command() -> list[str]:
 
 
 def start() -> None:
-    """At register: tidy the folder and put it on sys.path (nothing is imported)."""
+    """At register: tidy the folder and put it on sys.path (nothing is imported), and keep a
+    CUDA build's triton from loading into Blender (:func:`core.torchsetup.hide_triton`)."""
+    T.hide_triton()
     f = folder()
     try:
         f.tidy()
     except OSError as exc:
         print(f"SDF Recon: could not tidy {f.base}: {exc}")
     f.activate()
+
+
+def stop() -> None:
+    """At unregister."""
+    T.unhide_triton()
 
 
 def bundled_info() -> dict:
@@ -208,8 +215,10 @@ def install_task(build_id: str = "", version: str = T.TORCH_VERSION, index_url: 
 
     def describe(result: T.Installed):
         where = "CUDA" if result.cuda else ("Apple MPS" if result.mps else "CPU")
+        then = ("Restart Blender to use it (the one removed before is still loaded)."
+                if _removed_while_loaded else "The learned methods are available.")
         return (f"installed PyTorch {result.version} ({result.megabytes:.0f} MB, "
-                f"{result.seconds:.0f} s; {where}). The learned methods are available.")
+                f"{result.seconds:.0f} s; {where}). {then}")
 
     return BackgroundTask(JOB_KEY, "install", work, _finished, describe)
 

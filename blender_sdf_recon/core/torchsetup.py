@@ -228,6 +228,39 @@ def forget_devices() -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# triton
+
+
+class _NoTriton:
+    """A finder that says triton is not installed. Linux CUDA builds of torch come with
+    triton, which carries its own LLVM; torch imports it on first use of an optimiser (to ask
+    whether it is being compiled), and in a Blender process, which has loaded an LLVM of its
+    own (Mesa's llvmpipe, OSL), the second copy aborts the whole program ("Option
+    'print-pipeline-passes' registered more than once"). The add-on never compiles with
+    triton, so without it torch runs as on a CPU build (docs/benchmarks.md, *PyTorch in
+    Blender*)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "triton" or name.startswith("triton."):
+            raise ModuleNotFoundError(f"No module named {name!r} (hidden inside Blender: its "
+                                      "LLVM clashes with Blender's)", name=name)
+        return None
+
+
+_NO_TRITON = _NoTriton()
+
+
+def hide_triton() -> None:
+    """Make ``import triton`` fail in this process (see :class:`_NoTriton`)."""
+    if not any(isinstance(f, _NoTriton) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NO_TRITON)
+
+
+def unhide_triton() -> None:
+    sys.meta_path[:] = [f for f in sys.meta_path if not isinstance(f, _NoTriton)]
+
+
+# ---------------------------------------------------------------------------------------------
 # the add-on's folder
 
 
@@ -264,7 +297,9 @@ class Folder:
             os.replace(olds[-1], self.site)
             olds = olds[:-1]
         for path in olds + sorted(self.base.glob(".staging-*")):
-            if not _locked_by_other(path):
+            owner = path.with_name(path.name[:-len(".tmp")]) if path.name.endswith(".tmp") \
+                else path
+            if not _locked_by_other(owner):
                 _rmtree(path)
 
     def activate(self) -> bool:
@@ -422,6 +457,8 @@ def install(folder: Folder, requirements: list[str], *, index_url: str | None = 
     except BaseException:
         _rmtree(staging)
         raise
+    finally:
+        _rmtree(staging.with_name(staging.name + ".tmp"))
     megabytes = _tree_bytes(folder.site) / 1e6
     progress.update("verifying", 1.0, detail=f"{package} {info['version']} installed")
     return Installed(version=info["version"], location=str(folder.site), cuda=info["cuda"],
@@ -430,10 +467,15 @@ def install(folder: Folder, requirements: list[str], *, index_url: str | None = 
 
 
 def _run_pip(cmd, log, staging: Path, progress) -> tuple[int, list[str]]:
-    """Run pip, feeding its lines to the log and the progress; a cancel kills it."""
+    """Run pip, feeding its lines to the log and the progress; a cancel kills it. pip's
+    temporary files go to ``<staging>.tmp`` beside the target (the progress measures it; a
+    cancel deletes it with the staging folder)."""
+    scratch = staging.with_name(staging.name + ".tmp")
+    scratch.mkdir(exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     env["PYTHONNOUSERSITE"] = "1"
     env["PYTHONUNBUFFERED"] = "1"
+    env["TMPDIR"] = env["TEMP"] = env["TMP"] = str(scratch)
     kwargs = {}
     if os.name == "nt":
         kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP
@@ -454,7 +496,7 @@ def _run_pip(cmd, log, staging: Path, progress) -> tuple[int, list[str]]:
 
     reader = threading.Thread(target=read, name="sdf-recon-pip", daemon=True)
     reader.start()
-    parser = _PipProgress(progress, staging)
+    parser = _PipProgress(progress, staging, scratch)
     lines: list[str] = []
     done = False
     try:
@@ -503,9 +545,10 @@ class _PipProgress:
     'Downloading torch-….whl (527.0 MB)', 'Progress 1048576 of 526602329', 'Installing
     collected packages: …', 'Successfully installed …'."""
 
-    def __init__(self, progress, staging: Path):
+    def __init__(self, progress, staging: Path, scratch: Path):
         self.progress = progress
         self.staging = staging
+        self.scratch = scratch
         self.file = ""
         self.downloaded = 0  # bytes of finished downloads
         self.current = (0, 0)  # (done, total) of the download in flight
@@ -518,11 +561,9 @@ class _PipProgress:
         if match:
             done, total = int(match.group(1)), int(match.group(2))
             self.current = (done, total)
-            mb = (self.downloaded + done) / 1e6
-            frac = done / total if total else 0.0
-            self.progress.update("downloading", frac,
+            self.progress.update("downloading", self._fraction(),
                                  detail=f"{self.file}: {done / 1e6:.0f} of {total / 1e6:.0f} MB"
-                                 f" ({mb:.0f} MB in all)")
+                                 f" ({self._mb():.0f} MB in all)")
             if total and done >= total:
                 self.downloaded += total
                 self.current = (0, 0)
@@ -530,28 +571,45 @@ class _PipProgress:
         match = re.match(r"(?:Collecting|Processing|Looking in indexes:|Looking in links:)\s*"
                          r"(.*)", text)
         if match and self.installing_since is None:
-            self.progress.update("resolving", 0.5, detail=_short(text))
+            # pip resolves and downloads package by package: once the first download has
+            # started the bar stays in "downloading" (a phase that went back would jitter)
+            if self.file:
+                name = re.split(r"[<>=!~\[ ;(]", match.group(1).strip())[0]
+                self.progress.update("downloading", self._fraction(),
+                                     detail=_short(f"{name} ({self._mb():.0f} MB so far)"))
+            else:
+                self.progress.update("resolving", 0.5, detail=_short(text))
             return
         match = re.match(r"Downloading (\S+)", text)
         if match:
             # "torch", not the wheel's 60-character name: the line must fit the panel
             self.file = _short(Path(match.group(1)).name.split("-")[0], 24)
-            self.progress.update("downloading", 0.0, detail=f"{self.file}")
+            self.progress.update("downloading", self._fraction(), detail=f"{self.file}")
             return
         if text.startswith("Installing collected packages"):
             self.installing_since = time.monotonic()
             self.progress.update("installing", 0.0, detail="unpacking")
             return
 
+    def _mb(self) -> float:
+        return (self.downloaded + self.current[0]) / 1e6
+
+    def _fraction(self) -> float:
+        """Within downloading: the share of what pip has announced so far (it announces one
+        file at a time, so this runs ahead; the bar never goes back)."""
+        total = self.downloaded + self.current[1]
+        return (self.downloaded + self.current[0]) / total if total else 0.0
+
     def tick(self) -> None:
-        """No output for a while: while pip unpacks, show how much it has written."""
+        """No output for a while: while pip unpacks, show how much it has written (into its
+        temporary folder, which it moves into the target at the end)."""
         if self.installing_since is None:
             return
         now = time.monotonic()
         if now - self._last_size_at < 1.0:
             return
         self._last_size_at = now
-        written = _tree_bytes(self.staging)
+        written = _tree_bytes(self.staging) + _tree_bytes(self.scratch)
         # wheels unpack to about 3x their size (torch: 0.19 GB -> 0.8 GB)
         expected = max(3 * self.downloaded, 1)
         self.progress.update("installing", min(0.95, written / expected),
@@ -676,6 +734,10 @@ def explain_failure(lines: list[str], requirements: list[str], index_url: str | 
     pyver = f"Python {sys.version_info[0]}.{sys.version_info[1]}"
     if "No space left on device" in text:
         return "the disk is full: pip could not unpack the wheels; free some space and try again."
+    if "CERTIFICATE_VERIFY_FAILED" in text:
+        return (f"{host}'s certificate is not trusted here (a proxy that inspects HTTPS?): give "
+                "pip its certificate (PIP_CERT or pip's 'cert' setting), or install from a "
+                "file.")
     match = re.search(r"ERROR: (\S+\.whl) is not a supported wheel on this platform", text)
     if match:
         return (f"{Path(match.group(1)).name} is not for this Blender ({pyver} on "

@@ -486,7 +486,7 @@ FIGURE_JOB: dict = {}
 class SDF_RECON_OT_render_comparison(bpy.types.Operator):
     """Render a side-by-side figure of the selected point objects and their reconstructions,
     captioned with their metrics, plus CSV and Markdown tables beside it. From the UI it
-    renders cell by cell with Blender's render job (progress in the panel, ESC cancels)"""
+    renders one cell per timer tick (progress in the panel, ESC cancels between cells)"""
 
     bl_idname = "sdf_recon.render_comparison"
     bl_label = "Render Comparison"
@@ -498,7 +498,6 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
 
     _steps = None
     _timer = None
-    _display = None
 
     @classmethod
     def poll(cls, context):
@@ -550,20 +549,14 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
-        from ..blender import figure, render
+        from ..blender import figure
 
         points, results, path, engine, cell_size = self._inputs(context)
         if not points:
             self.report({"ERROR"}, "Select the point objects (and their results) to compare")
             return {"CANCELLED"}
         self._steps = figure.figure_from_objects_steps(points, results, path, engine=engine,
-                                                       cell_size=cell_size,
-                                                       render_cell=render.render_in_job)
-        # Blender's render job shows its image in a new window unless told not to: keep the
-        # user's layout, and put their choice back at the end (every exit path)
-        view = context.preferences.view
-        self._display = view.render_display_type
-        view.render_display_type = "NONE"
+                                                       cell_size=cell_size)
         FIGURE_JOB.update(done=0, total=0, cancel=False, path=path)
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -577,7 +570,7 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
             return {"RUNNING_MODAL"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
-        if FIGURE_JOB.get("cancel") and not bpy.app.is_job_running("RENDER"):
+        if FIGURE_JOB.get("cancel"):
             self._end(context)
             self.report({"INFO"}, "Render Comparison cancelled")
             return {"CANCELLED"}
@@ -616,9 +609,6 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
             except (ReferenceError, RuntimeError, ValueError):
                 pass
             self._timer = None
-        if self._display is not None:
-            context.preferences.view.render_display_type = self._display
-            self._display = None
         FIGURE_JOB.clear()
         try:
             context.workspace.status_text_set(None)

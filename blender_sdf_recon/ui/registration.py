@@ -50,3 +50,4 @@ def unregister():
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)
     _CLASSES.clear()
+    torchsetup.stop()

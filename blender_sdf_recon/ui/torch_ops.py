@@ -104,9 +104,12 @@ class SDF_RECON_OT_torch_install_file(bpy.types.Operator, ImportHelper):
         mode = "INVOKE_DEFAULT" if context.window is not None and not bpy.app.background \
             else "EXEC_DEFAULT"
         try:
-            return bpy.ops.sdf_recon.torch_install(mode, wheel=path)
+            started = bpy.ops.sdf_recon.torch_install(mode, wheel=path)
         except RuntimeError:
             return {"CANCELLED"}  # the install reported its error already
+        # this operator is done either way: the install runs as its own (modal) operator, and
+        # handing its RUNNING_MODAL on would leave this one registered as modal forever
+        return {"FINISHED"} if started & {"RUNNING_MODAL", "FINISHED"} else {"CANCELLED"}
 
 
 class SDF_RECON_OT_torch_remove(bpy.types.Operator):
