@@ -94,7 +94,7 @@ def test_bad_paths_are_refused(bpy_clean, tmp_path, kind):
     path = tmp_path / "nothing.pts"
     if kind == "directory":
         path.mkdir()
-    with pytest.raises(RuntimeError, match="not found" if kind == "missing" else "directory"):
+    with pytest.raises(RuntimeError, match="not found" if kind == "missing" else "folder"):
         bpy.ops.sdf_recon.import_pts(filepath=str(path))
     assert snapshot(bpy) == before
 

@@ -103,7 +103,7 @@ def test_missing_path_and_directory(tmp_path):
         core.read_points(tmp_path / "nope.pts")
     folder = tmp_path / "folder.pts"
     folder.mkdir()
-    with pytest.raises(InputFileError, match="is a directory"):
+    with pytest.raises(InputFileError, match="is a folder"):
         core.read_points(folder)
 
 

@@ -54,5 +54,25 @@ class Cancelled(Exception):
     """Raised inside a job when the user asked it to stop. Not an error: nothing is reported."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP reached the command line: raised like Ctrl-C's KeyboardInterrupt
+    (so every ``with`` block and ``except BaseException`` cleans up the same way), at the next
+    progress check (see :mod:`.safeio`)."""
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = int(signum)
+        try:
+            self.name = signal.Signals(signum).name
+        except ValueError:
+            self.name = f"signal {signum}"
+        super().__init__(self.name)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
 class JobBusyError(SDFReconError):
     """A reconstruction is already running for this object."""

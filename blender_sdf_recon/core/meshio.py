@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import InputFileError
 from .mesh import Mesh
-from .pointio import _check_path, _open, read_mesh
+from .pointio import UTF16_ADVICE, _check_path, _looks_utf16, _open, finish_line, read_mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
 #: bytes of text decoded at a time (whole lines)
@@ -184,11 +184,13 @@ def _lines(p: Path, fh, size: int, start: int = 0, first_line: int = 1):
         data = fh.read(min(_CHUNK, size - pos))
         if not data:
             break
-        if pos + len(data) < size and not data.endswith(b"\n"):
-            data += fh.readline(size - pos - len(data))
-        if b"\0" in data:
+        if b"\0" in data:  # before completing the last line: it may be gigabytes long
+            if data.startswith((b"\xff\xfe", b"\xfe\xff")) or _looks_utf16(data):
+                raise InputFileError(p, f"this file is UTF-16 text; {UTF16_ADVICE}.")
             raise InputFileError(p, "holds NUL bytes: it is binary, not text (or damaged).",
                                  line=line + data[:data.index(b"\0")].count(b"\n"))
+        if pos + len(data) < size and not data.endswith(b"\n"):
+            data += finish_line(p, fh, size - pos - len(data), line + data.count(b"\n"))
         pos += len(data)
         for text in data.split(b"\n"):
             words = text.split(b"#", 1)[0].split()

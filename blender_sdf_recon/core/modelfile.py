@@ -17,6 +17,7 @@ before building anything from it (see ``neural.load``).
 from __future__ import annotations
 
 import json
+import math
 import struct
 from pathlib import Path
 
@@ -34,13 +35,13 @@ META_KEY = "blender_sdf_recon"
 
 def write(path, meta: dict, state: dict) -> Path:
     """Write ``state`` (name -> torch tensor or numpy array) with ``meta`` (JSON-serialisable)
-    to ``path``: ``.safetensors`` by suffix, else a torch archive. Atomic (``.part``, then
-    renamed; removed on failure)."""
-    from .pointio import _atomic
+    to ``path``: ``.safetensors`` by suffix, else a torch archive. Atomic (a temporary of its
+    own, then renamed: :func:`.safeio.atomic_write`)."""
+    from .safeio import atomic_write
 
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    with _atomic(p) as fh:
+    with atomic_write(p) as fh:
         if p.suffix.lower() == ".safetensors":
             _write_safetensors(fh, meta, state)
         else:
@@ -86,9 +87,9 @@ def read(path, tensors: bool = True) -> tuple[dict, dict]:
     :class:`ModelFileError` for anything that is not a model file this package wrote.
     ``tensors=False``: a safetensors file's layout is checked but its tensors are not read
     (state is empty), to tell what a file is without reading it all."""
-    p = Path(path)
-    if not p.is_file():
-        raise ModelFileError(f"model file not found: {p}.")
+    from .safeio import check_regular
+
+    p = check_regular(path, "model file", ModelFileError)
     size = p.stat().st_size
     with open(p, "rb") as fh:
         head = fh.read(8)
@@ -147,7 +148,7 @@ def _read_safetensors(p: Path, fh, head: bytes, size: int,
                 isinstance(o, int) and not isinstance(o, bool) for o in offsets)):
             raise bad(f"tensor '{name[:40]}' has bad data offsets")
         begin, end = offsets
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        count = math.prod(shape)  # Python integers: a product of huge sides cannot wrap
         if not 0 <= begin <= end <= data_size or end - begin != count * \
                 np.dtype(_DTYPES[dtype]).itemsize:
             raise bad(f"tensor '{name[:40]}' does not fit the file (bytes {begin:,}-{end:,} of "

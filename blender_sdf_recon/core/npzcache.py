@@ -1,16 +1,17 @@
 """Keyed ``.npz`` caches (a collection's samples, IM-NET voxels, ONet points, SAP targets): one
 file per shape holding a ``key`` (everything that decides its contents) and the arrays; a file
 that is missing, damaged or made from other inputs reads as ``None``, so it is made again, and
-one is written atomically (a temporary file, then a rename)."""
+one is written atomically (:func:`.safeio.atomic_write`)."""
 
 from __future__ import annotations
 
-import os
 import zipfile
 import zlib
 from pathlib import Path
 
 import numpy as np
+
+from .safeio import atomic_write
 
 
 def read(path: Path, key: str) -> dict | None:
@@ -27,13 +28,7 @@ def read(path: Path, key: str) -> dict | None:
 
 def write(path: Path, key: str, compressed: bool = True, **arrays) -> None:
     """``arrays`` and ``key`` to ``path`` atomically (the folder is made when missing)."""
-    path.parent.mkdir(exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
+    path.parent.mkdir(parents=True, exist_ok=True)
     save = np.savez_compressed if compressed else np.savez
-    try:
-        with open(tmp, "wb") as fh:
-            save(fh, key=np.array(key), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as fh:
+        save(fh, key=np.array(key), **arrays)

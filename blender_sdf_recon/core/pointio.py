@@ -17,7 +17,8 @@ chunks (bench/io_bench.py, "Peak memory of reading").
 
 Writers keep full precision (positions as PLY ``double``, 17 significant digits in text), so
 georeferenced coordinates (x ~ 5e5, y ~ 4e6 and beyond) survive a round trip, and a file appears
-complete or not at all (written to ``.part``, then renamed; the ``.part`` is removed on failure).
+complete or not at all (written to a temporary of its own in the same folder, then renamed over
+the output; see :mod:`.safeio`).
 """
 
 from __future__ import annotations
@@ -30,13 +31,14 @@ import stat
 import sys
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputFileError, MissingNormalsError
 from .mesh import Mesh
+from .safeio import atomic_write, check_name_length, check_writable
 
 POINT_SUFFIXES = (".pts", ".xyz", ".txt", ".ply")
 MESH_SUFFIXES = (".ply", ".obj")
@@ -56,6 +58,9 @@ class PointCloud:
     points: np.ndarray
     normals: np.ndarray | None
     path: str | None = None
+    #: what the reader noticed without refusing the file (a Leica count line that disagrees
+    #: with the points present), for the user to read
+    warnings: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -171,7 +176,7 @@ def _check_path(path) -> tuple[Path, int]:
     except OSError as exc:
         raise InputFileError(p, f"cannot be read: {exc.strerror or exc}.") from None
     if stat.S_ISDIR(st.st_mode):
-        raise InputFileError(p, "is a directory, not a file. Choose a point cloud file inside it.")
+        raise InputFileError(p, "is a folder, not a file. Choose a file inside it.")
     if not stat.S_ISREG(st.st_mode):
         kind = ("a named pipe (FIFO)" if stat.S_ISFIFO(st.st_mode) else
                 "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
@@ -191,12 +196,74 @@ def _open(p: Path):
         yield fh
 
 
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")
+#: how to convert a UTF-16 file, for the messages
+UTF16_ADVICE = ("convert it to UTF-8, e.g. 'iconv -f UTF-16 -t UTF-8 IN > OUT', or in "
+                "PowerShell 'Get-Content IN | Set-Content -Encoding utf8 OUT'")
+
+
+def _looks_utf16(data: bytes) -> bool:
+    """UTF-16 text without a byte-order mark: ASCII characters with a NUL beside each."""
+    head = data[:4096]
+    if len(head) < 8:
+        return False
+    even, odd = head[0::2], head[1::2]
+    return (odd.count(0) > 0.9 * len(odd) and even.count(0) < 0.1 * len(even)) or \
+        (even.count(0) > 0.9 * len(even) and odd.count(0) < 0.1 * len(odd))
+
+
+def nul_error(p: Path, data: bytes, line: int) -> InputFileError:
+    """The error for text holding NUL bytes: UTF-16 said as such, with the conversion."""
+    if data.startswith(_UTF16_BOMS) or _looks_utf16(data):
+        return InputFileError(p, f"this file is UTF-16 text, which cannot be read here; "
+                              f"{UTF16_ADVICE}.")
+    return InputFileError(p, "looks like a binary file, not text (it holds NUL bytes). "
+                          "Expected lines of numbers x y z nx ny nz.",
+                          line=line + data[:data.index(b"\0")].count(b"\n"))
+
+
+@contextmanager
+def _open_text(p: Path, size: int):
+    """(binary file, size) of a text file for the line readers: UTF-16 with a byte-order mark
+    (what PowerShell's ``>`` writes) is converted to UTF-8 in a temporary file first, in
+    blocks (line numbers stay the same); UTF-16 without a mark is refused with the advice."""
+    with _open(p) as fh:
+        head = fh.read(4096)
+        fh.seek(0)
+        if not head.startswith(_UTF16_BOMS):
+            if _looks_utf16(head):
+                raise nul_error(p, head, 1)
+            yield fh, size
+            return
+        import codecs
+        import tempfile
+
+        decoder = codecs.getincrementaldecoder("utf-16")(errors="strict")
+        with tempfile.TemporaryFile() as out:
+            try:
+                while True:
+                    block = fh.read(CHUNK_BYTES)
+                    text = decoder.decode(block, final=not block)
+                    out.write(text.encode("utf-8"))
+                    if not block:
+                        break
+            except UnicodeDecodeError as exc:
+                raise InputFileError(p, f"starts like UTF-16 text but is not ({exc.reason}); "
+                                     f"{UTF16_ADVICE}.") from None
+            out.flush()
+            converted = out.tell()
+            out.seek(0)
+            yield out, converted
+
+
 def check_output(path, suffixes=None) -> Path:
     """Refuse an output path before any work is done: a folder, a missing folder, a wrong
-    suffix. Returns it as a Path."""
+    suffix, a name that cannot be created there (too long, a read-only folder; the temporary
+    the write will use is tried too). Returns it as a Path."""
     p = Path(path)
     if suffixes is not None and p.suffix.lower() not in suffixes:
         raise InputFileError(p, f"the output must end in {' or '.join(suffixes)}.")
+    check_name_length(p)
     if p.is_dir():
         raise InputFileError(p, "is a folder; give a file name for the output.")
     parent = p.parent if str(p.parent) else Path(".")
@@ -204,26 +271,7 @@ def check_output(path, suffixes=None) -> Path:
         raise InputFileError(p, f"the output folder '{parent}' does not exist.")
     if not os.access(parent, os.W_OK):
         raise InputFileError(p, f"the output folder '{parent}' is not writable.")
-    return p
-
-
-@contextmanager
-def _atomic(path, mode: str = "wb", newline=None):
-    """Write ``path`` through ``path.part``: renamed when the block succeeds, removed if not."""
-    p = Path(path)
-    if p.is_dir():
-        raise InputFileError(p, "is a folder; give a file name for the output.")
-    tmp = p.with_name(p.name + ".part")
-    try:
-        with open(tmp, mode, newline=newline) as fh:
-            yield fh
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    return check_writable(p)
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,6 +320,31 @@ def _column_error(p: Path, columns: int, line: int, require_normals: bool):
                           "(x y z, no normals).", line=line)
 
 
+#: the longest text line read (a line of six numbers takes well under 200 bytes)
+MAX_LINE_BYTES = 1 << 20
+
+
+def finish_line(p: Path, fh, left: int, line: int) -> bytes:
+    """The rest of the current line (up to ``left`` bytes of the file), read in blocks and
+    checked for NUL bytes as it comes: a line longer than :data:`MAX_LINE_BYTES` is refused,
+    never read whole."""
+    parts, got = [], 0
+    while got < left:
+        piece = fh.readline(min(1 << 16, left - got))
+        if not piece:
+            break
+        if b"\0" in piece:
+            raise nul_error(p, piece, line)
+        parts.append(piece)
+        got += len(piece)
+        if piece.endswith(b"\n"):
+            break
+        if got > MAX_LINE_BYTES:
+            raise InputFileError(p, f"has a line longer than {MAX_LINE_BYTES >> 20} MB; this is "
+                                 "not a text file of points (one point per line).", line=line)
+    return b"".join(parts)
+
+
 class _TextChunks:
     """Whole lines of a text file, a few MB at a time: (first line number, bytes)."""
 
@@ -288,12 +361,11 @@ class _TextChunks:
             data = fh.read(min(self.chunk, self.size - self.pos))
             if not data:
                 break
+            if b"\0" in data:  # before completing the last line: it may be gigabytes long
+                raise nul_error(self.p, data, self.line)
             if self.pos + len(data) < self.size and not data.endswith(b"\n"):
-                data += fh.readline(self.size - self.pos - len(data))
-            if b"\0" in data:
-                raise InputFileError(self.p, "looks like a binary file, not text (it holds NUL "
-                                     "bytes). Expected lines of numbers x y z nx ny nz.",
-                                     line=self.line + data[:data.index(b"\0")].count(b"\n"))
+                data += finish_line(self.p, fh, self.size - self.pos - len(data),
+                                    self.line + data.count(b"\n"))
             start_line, start_pos = self.line, self.pos
             self.pos += len(data)
             self.line += data.count(b"\n")
@@ -358,7 +430,10 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
     (x y z), or a scanner's 4 or 7 (x y z intensity [r g b], with or without a first line
     holding the point count), whose positions are read when normals will be estimated."""
     p, size = _check_path(path)
-    with _open(p) as fh:
+    with _open_text(p, size) as (fh, size):
+        head = fh.read(min(size, CHUNK_BYTES))
+        if b"\0" in head:  # refused before a pass over the whole file
+            raise nul_error(p, head, 1)
         lines_upper = _count_lines(fh, size, progress=progress)
         chunks = iter(_TextChunks(p, fh, size))
         points = normals = None
@@ -375,6 +450,7 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
                     continue
                 columns, skip_first_row = _text_columns(p, first, require_normals)
                 first_line = first[0][0]
+                declared = first[0][1][0] if skip_first_row else None
                 if columns == 6 or (columns in (3, 4, 7) and not require_normals):
                     # a data line holds at least `columns` one-digit numbers and separators
                     rows_upper = min(lines_upper, (size - offset + 1) // (2 * columns) + 1)
@@ -420,8 +496,29 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
 
         points = _shrink(points, filled)
         normals = None if normals is None else _shrink(normals, filled)
-        return validate_cloud(points, normals, p, line_of, require_normals=require_normals,
-                              own=True)
+        cloud = validate_cloud(points, normals, p, line_of, require_normals=require_normals,
+                               own=True)
+        if declared is not None:
+            note = _count_line_note(p, declared, first_line, filled)
+            if note:
+                cloud.warnings.append(note)
+        return cloud
+
+
+def _count_line_note(p: Path, declared: str, line: int, present: int) -> str | None:
+    """A warning when a Leica file's count line disagrees with the points it holds. Not an
+    error: the points present are read and checked line by line; a count that disagrees
+    usually means an edited or merged export, which the user should hear about."""
+    try:
+        value = float(declared)
+    except ValueError:
+        value = float("nan")
+    if value == present:
+        return None
+    said = f"{int(value):,}" if value.is_integer() else declared[:40]
+    return (f"{p.name}, line {line}: the count line says {said} points but the file holds "
+            f"{present:,}; the {present:,} present were read (check the export if points are "
+            "missing).")
 
 
 def _shrink(array: np.ndarray, n: int) -> np.ndarray:
@@ -480,7 +577,7 @@ def write_points_text(path, points: np.ndarray, normals: np.ndarray | None) -> N
     """Write ``x y z nx ny nz`` lines (or ``x y z`` when normals is None); positions with 17
     significant digits (float64 exactly), normals with 9."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    with _atomic(path, "w", newline="\n") as fh:
+    with atomic_write(path, "w", newline="\n") as fh:
         fh.write("# " + ("x y z nx ny nz" if normals is not None else "x y z") +
                  " (written by blender_sdf_recon)\n")
         if normals is None:
@@ -961,6 +1058,7 @@ def read_points_ply(path, require_normals: bool = True, progress=None) -> PointC
 
 def read_points(path, require_normals: bool = True, progress=None) -> PointCloud:
     """Read a point cloud from ``.pts``, ``.xyz``, ``.txt`` or ``.ply``."""
+    _check_path(path)  # a missing file, a folder, a FIFO: said as such, whatever the suffix
     suffix = Path(path).suffix.lower()
     if suffix == ".ply":
         return read_points_ply(path, require_normals, progress)
@@ -988,7 +1086,7 @@ def write_points_ply(path, points: np.ndarray, normals: np.ndarray | None = None
               f"element vertex {len(points)}"]
     header += [f"property {'double' if t == 'f8' else 'float'} {n}" for n, t in fields]
     header += ["end_header"]
-    with _atomic(path) as fh:
+    with atomic_write(path) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         if binary:
             fh.write(rec.tobytes())
@@ -1038,7 +1136,7 @@ def read_mesh(path, progress=None) -> Mesh:
 def _read_obj(p: Path):
     _, size = _check_path(p)
     verts, polys = [], []
-    with _open(p) as fh:
+    with _open_text(p, size) as (fh, size):
         for start_line, _, data in _TextChunks(p, fh, size):
             text = data.decode("utf-8", errors="replace")
             for number, line in enumerate(text.splitlines(), start=start_line):
@@ -1069,13 +1167,13 @@ def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None) -> None:
     """Write ``.ply`` (binary, native byte order, vertex positions as ``double`` so that
     georeferenced coordinates keep every digit) or ``.obj`` (17 significant digits).
 
-    The file appears complete or not at all (written to ``.part``, then renamed)."""
+    The file appears complete or not at all (:func:`.safeio.atomic_write`)."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in (".ply", ".obj"):
         raise InputFileError(p, f"unsupported output type '{suffix}'. Use .ply or .obj.")
     if suffix == ".ply":
-        with _atomic(p) as fh:
+        with atomic_write(p) as fh:
             fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
             if normals is not None:
                 fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
@@ -1098,7 +1196,7 @@ def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None) -> None:
             rec["v"] = mesh.faces
             fh.write(rec.tobytes())
     else:
-        with _atomic(p, "w", newline="\n") as fh:
+        with atomic_write(p, "w", newline="\n") as fh:
             fh.write("# written by blender_sdf_recon\n")
             np.savetxt(fh, mesh.vertices, fmt="v %.17g %.17g %.17g")
             if normals is not None:

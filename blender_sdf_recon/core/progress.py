@@ -12,7 +12,21 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 
-from .errors import Cancelled
+from .errors import Cancelled, Terminated
+
+#: the signal the command line was asked to stop by (SIGTERM, SIGHUP), 0 when none: every
+#: progress check raises :class:`Terminated` once it is set (see :func:`request_stop`)
+_STOP = [0]
+
+
+def request_stop(signum: int) -> None:
+    """Make every progress check raise :class:`Terminated` from now on (the command line's
+    SIGTERM and SIGHUP handler; 0 clears it)."""
+    _STOP[0] = int(signum)
+
+
+def stop_requested() -> int:
+    return _STOP[0]
 
 
 @dataclass(frozen=True)
@@ -115,6 +129,8 @@ class Progress:
 
     def check(self) -> None:
         """Raise :class:`Cancelled` if a cancel was requested."""
+        if _STOP[0]:
+            raise Terminated(_STOP[0])
         if self._cancel.is_set():
             raise Cancelled()
 
@@ -137,7 +153,8 @@ class NullProgress(Progress):
     """Accepts updates and never cancels; the default for plain API calls."""
 
     def update(self, phase=None, fraction=0.0, detail=None, **losses) -> None:  # noqa: D102
-        return None
+        if _STOP[0]:
+            raise Terminated(_STOP[0])
 
 
 def ensure(progress: Progress | None) -> Progress:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .safeio import atomic_write, write_text
 from .settings import METHODS
 
 METHOD_TITLES = {m[0]: m[1] for m in METHODS}
@@ -73,7 +74,7 @@ def write_tables(rows: list[FigureRow], out: Path) -> tuple[Path, Path]:
             for key in TABLE_KEYS:
                 rec[key] = "" if not m or m.get(key) is None else m[key]
             records.append(rec)
-    with open(csv_path, "w", newline="") as fh:
+    with atomic_write(csv_path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(records[0]) if records else ["input"])
         writer.writeheader()
         writer.writerows(records)
@@ -102,5 +103,5 @@ def write_tables(rows: list[FigureRow], out: Path) -> tuple[Path, Path]:
     tau = next((r["tau_rel"] for r in records if r["tau_rel"] != ""), None)
     note = f"\nF-score at τ = {100 * tau:.2g}% of the reference's bounding-box diagonal; " \
         "percentages are of that diagonal.\n" if tau else "\n"
-    md_path.write_text("\n".join(lines) + "\n" + note)
+    write_text(md_path, "\n".join(lines) + "\n" + note)
     return csv_path, md_path
