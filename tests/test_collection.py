@@ -347,7 +347,8 @@ def test_cancelled_generation_leaves_nothing(tmp_path):
 
     with pytest.raises(Cancelled):
         C.generate("airplane", 3, 0, tmp_path / "out", progress=CancelOnSecond())
-    assert list((tmp_path / "out").iterdir()) == []
+    # the collection was being built beside "out": nothing of it (nor its lock) is left
+    assert list(tmp_path.iterdir()) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -580,7 +581,8 @@ def _refused(tmp_path, name, write):
     with pytest.raises(SDFReconError) as info:
         C.import_folder(src, out)
     assert name in str(info.value)
-    assert list(out.iterdir()) == []
+    # built beside "out" and swapped in only when complete: nothing of it is left
+    assert not out.exists() and all(p.name.endswith(".src") for p in tmp_path.iterdir())
     return str(info.value)
 
 

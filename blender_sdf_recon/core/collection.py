@@ -51,8 +51,12 @@ import math
 import os
 import re
 import shutil
+import sys
+import tempfile
+import unicodedata
 import zlib
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +78,7 @@ from .mesh import Mesh, sample_surface
 from .meshio import MESH_SUFFIXES, read_any_mesh
 from .pointio import read_mesh, write_mesh
 from .progress import CheckOnly, ensure
+from .safeio import TEMP_SUFFIX, TEMP_TAG, FolderLock, atomic_write, temp_prefix, write_error
 
 FORMAT = "blender_sdf_recon.collection"
 FORMAT_VERSION = 1
@@ -102,7 +107,8 @@ PROBE_OFFSET = 0.01
 #: refuse an import when more probes than this are neither clearly inside nor outside
 AMBIGUOUS_LIMIT = 0.02
 
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+#: a shape name: letters and digits of any script, then also _ . - (no separators, no spaces)
+_NAME = re.compile(r"^[^\W_][\w.-]{0,127}$")
 _SHA = re.compile(r"^[0-9a-f]{64}$")
 _FOUR_PI = 4.0 * math.pi
 
@@ -533,8 +539,75 @@ class Collection:
         return read_mesh(self.path(name))
 
     def sample_path(self, name: str) -> Path:
+        """Where the shape's training samples are cached (see :meth:`cache_target`)."""
+        return self.cache_target(SAMPLES_DIR, name)
+
+    def cache_target(self, kind: str, name: str) -> Path:
+        """Where a cache of ``kind`` (one of :data:`CACHE_DIRS`) for shape ``name`` is
+        written: in the collection's folder, or, where that cannot be written (read-only
+        storage, someone else's folder), in the user's cache folder (:func:`user_cache_dir`)."""
         self.record(name)
-        return self.root / SAMPLES_DIR / f"{name}.npz"
+        return self._cache_dir(kind) / f"{name}.npz"
+
+    def find_cache(self, kind: str, name: str, read):
+        """(``read(path)`` of the first cache of ``kind`` for ``name`` that gives a value, or
+        None; the path to write a fresh one to). The collection's own folder is read first, so
+        caches shipped with a read-only collection are used."""
+        own = self.root / kind / f"{name}.npz"
+        target = self.cache_target(kind, name)
+        for path in dict.fromkeys([own, target]):
+            if path.is_file():
+                value = read(path)
+                if value is not None:
+                    return value, target
+        return None, target
+
+    def _cache_dir(self, kind: str) -> Path:
+        if kind not in CACHE_DIRS:
+            raise ValueError(f"unknown cache {kind!r}")
+        known = self.__dict__.setdefault("_caches", {})
+        if kind not in known:
+            own = self.root / kind
+            elsewhere = user_cache_dir() / "collections" / hashlib.sha256(
+                os.fsencode(os.path.realpath(self.root))).hexdigest()[:16] / kind
+            for place in (own, elsewhere):
+                if _can_write(place):
+                    known[kind] = place
+                    break
+            else:
+                raise SDFReconError(f"the collection {self.root} cannot be written (read-only "
+                                    f"storage?) and neither can the cache folder {elsewhere}; "
+                                    "set SDF_RECON_CACHE to a folder that can be written, or "
+                                    "copy the collection somewhere writable.")
+        return known[kind]
+
+
+def user_cache_dir() -> Path:
+    """Where caches go when a collection's own folder cannot be written: ``SDF_RECON_CACHE``,
+    else the platform's user cache folder (``XDG_CACHE_HOME`` or ``~/.cache`` on Linux)."""
+    given = os.environ.get("SDF_RECON_CACHE")
+    if given:
+        return Path(given)
+    if sys.platform == "win32":
+        base = os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local"
+    elif sys.platform == "darwin":
+        base = Path.home() / "Library" / "Caches"
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "blender_sdf_recon"
+
+
+def _can_write(folder: Path) -> bool:
+    """Whether files can be made in ``folder`` (made if missing): tried, not guessed from the
+    permission bits, which say nothing about read-only mounts."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".probe", suffix=TEMP_SUFFIX)
+        os.close(fd)
+        os.unlink(probe)
+        return True
+    except OSError:
+        return False
 
 
 def _sha256(path: Path) -> str:
@@ -545,16 +618,10 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
-            json.dump(data, fh, indent=1, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+def _write_json(path: Path, data: dict, sweep_stale: bool = True) -> None:
+    with atomic_write(path, "w", newline="\n", sweep_stale=sweep_stale) as fh:
+        json.dump(data, fh, indent=1, allow_nan=False)
+        fh.write("\n")
 
 
 def _check_count(count, what: str, most: int) -> int:
@@ -582,31 +649,140 @@ def _split(names: list[str], fraction: float, seed: int) -> tuple[list[str], lis
             [m for i, m in enumerate(names) if i in test])
 
 
-def _prepare_out(out, overwrite: bool) -> Path:
-    """The output folder, created if missing; refused if it holds anything but (with
-    ``overwrite``) a collection, whose own files are then removed."""
+#: the folders a collection's own caches live in (made by samples() and by training the ONet,
+#: SAP and IM-NET spaces): part of the collection, so --overwrite replaces them with it
+CACHE_DIRS = (SAMPLES_DIR, "onet", "sap", "voxels")
+#: ``.NAME.build-XXXXXXXX.tmp`` / ``.NAME.old-XXXXXXXX.tmp``: a collection being built beside
+#: the old one, and the old one during the swap
+_BUILD_TAGS = ("build-", "old-")
+
+
+def _site(out) -> Path:
+    """The folder a collection goes to (a link to a folder is followed: the collection is
+    built beside the folder it points to)."""
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise SDFReconError(f"the output {root} is a file; give a folder for the collection.")
-    root.mkdir(parents=True, exist_ok=True)
+    if root.is_symlink():
+        root = Path(os.path.realpath(root))
+    root.parent.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+def _check_replaceable(root: Path, overwrite: bool) -> None:
+    """Refuse to build where a non-empty folder is, unless it is a collection and
+    ``overwrite`` is given; refuse a collection folder holding files that are not its own."""
+    if not root.exists():
+        return
     entries = list(root.iterdir())
     if not entries:
-        return root
+        return
     if not overwrite:
         raise SDFReconError(f"the output folder {root} is not empty; choose an empty or new "
-                            "folder (or pass overwrite=True to replace a collection there).")
-    old = load(root)  # refuses folders that are not collections
-    other = {e.name for e in entries} - {MANIFEST, SAMPLES_DIR} - \
+                            "folder, or add --overwrite to replace the collection in it.")
+    if not (root / MANIFEST).is_file():
+        raise SDFReconError(f"--overwrite replaces a collection, but {root} is not a shape "
+                            f"collection (it has no {MANIFEST}); choose an empty or new "
+                            "folder.")
+    old = load(root)  # refuses a damaged manifest
+    other = {e.name for e in entries} - {MANIFEST, *CACHE_DIRS} - \
         {old.record(n)["file"] for n in old.names}
     if other:
         raise SDFReconError(f"the output folder {root} holds files that are not part of its "
-                            f"collection ({', '.join(sorted(other)[:3])}); choose another "
-                            "folder.")
-    (root / MANIFEST).unlink()
-    for name in old.names:
-        (root / old.record(name)["file"]).unlink(missing_ok=True)
-    shutil.rmtree(root / SAMPLES_DIR, ignore_errors=True)
-    return root
+                            f"collection ({', '.join(sorted(other)[:3])}); --overwrite would "
+                            "delete them. Move them away or choose another folder.")
+
+
+def _build_name(root: Path, tag: str) -> str:
+    return temp_prefix(root.name, root.parent)[:-len(TEMP_TAG)] + "." + tag
+
+
+def _remove_dead_builds(root: Path) -> None:
+    """Under the folder's lock: remove what killed runs left beside it (a half-built
+    collection); an old collection caught between the two renames of a swap is put back."""
+    names = {tag: _build_name(root, tag) for tag in _BUILD_TAGS}
+    for entry in root.parent.iterdir():
+        if not entry.name.endswith(TEMP_SUFFIX) or not entry.is_dir() or entry.is_symlink():
+            continue
+        if entry.name.startswith(names["old-"]) and not root.exists():
+            entry.rename(root)
+        elif entry.name.startswith(names["build-"]) or entry.name.startswith(names["old-"]):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two folders in one atomic step (Linux's renameat2 RENAME_EXCHANGE); False where
+    the system or the file system cannot."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    return False
+
+
+def _swap_in(build: Path, root: Path) -> None:
+    """Put the finished collection ``build`` where ``root`` is, in one step where the system
+    allows (else two renames, which a later run repairs if it is killed between them)."""
+    if not root.exists():
+        os.rename(build, root)
+        return
+    if not any(root.iterdir()):
+        root.rmdir()
+        os.rename(build, root)
+        return
+    if _exchange(build, root):
+        shutil.rmtree(build, ignore_errors=True)  # now the old collection
+        return
+    old = Path(tempfile.mkdtemp(dir=root.parent, prefix=_build_name(root, "old-"),
+                                suffix=TEMP_SUFFIX))
+    old.rmdir()
+    os.rename(root, old)
+    try:
+        os.rename(build, root)
+    except BaseException:
+        os.rename(old, root)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def _building(out, overwrite: bool):
+    """A new collection for folder ``out``: yields the hidden folder beside it to write into
+    (``.NAME.build-XXXXXXXX.tmp``), then swaps it in when the block succeeds. The folder is
+    locked against other writers meanwhile; a failure, Ctrl-C or SIGTERM removes the build and
+    leaves what was at ``out`` untouched."""
+    root = _site(out)
+    with FolderLock(root, "collection folder"):
+        _check_replaceable(root, overwrite)
+        _remove_dead_builds(root)
+        try:
+            build = Path(tempfile.mkdtemp(dir=root.parent, prefix=_build_name(root, "build-"),
+                                          suffix=TEMP_SUFFIX))
+        except OSError as exc:
+            raise write_error(root, exc) from None
+        try:
+            os.chmod(build, 0o777 & ~_umask())
+            yield build
+            _swap_in(build, root)
+        except BaseException:
+            shutil.rmtree(build, ignore_errors=True)
+            raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _name_width(count: int) -> int:
@@ -626,26 +802,25 @@ def generate(family: str, count: int, seed: int, out, test_fraction: float = 0.2
     """A collection of ``count`` shapes of ``family`` in folder ``out``, named
     ``<family>_0000`` and up, shape ``i`` made by :func:`~.families.make` with
     :func:`shape_seed` ``(seed, i)``; ``round(test_fraction * count)`` of them (drawn by
-    ``seed``) form the test split. The manifest is written last: a generation that fails or is
-    cancelled removes what it wrote and leaves no collection behind."""
+    ``seed``) form the test split. The collection is built in a hidden folder beside ``out``
+    and swapped in only when complete (``overwrite``: replacing the collection there), with
+    ``out`` locked against other writers meanwhile: a generation that fails or is cancelled
+    (Ctrl-C, SIGTERM) leaves whatever was at ``out`` untouched."""
     family = check_family(family)
     count = _check_count(count, "number of shapes", MAX_SHAPES)
     seed = check_seed(seed)
     fraction = _check_fraction(test_fraction)
     resolution = check_resolution(resolution)
     progress = ensure(progress)
-    root = _prepare_out(out, overwrite)
     names = [f"{family}_{i:0{_name_width(count)}d}" for i in range(count)]
     train, test = _split(names, fraction, seed)
     shapes: dict[str, dict] = {}
-    written: list[Path] = []
-    try:
+    with _building(out, overwrite) as build:
         for i, name in enumerate(names):
             progress.update("generating", i / count, f"{name} ({i + 1} of {count})")
             mesh, params = make(family, shape_seed(seed, i), resolution, progress=progress)
             report = closed_report(mesh)
-            path = root / f"{name}.ply"
-            written.append(path)
+            path = build / f"{name}.ply"
             write_mesh(path, mesh)
             shapes[name] = {"file": path.name, "faces": mesh.num_faces,
                             "vertices": mesh.num_vertices, "sha256": _sha256(path),
@@ -656,13 +831,9 @@ def generate(family: str, count: int, seed: int, out, test_fraction: float = 0.2
                     "family": family, "seed": seed, "test_fraction": fraction,
                     "unit_radius": UNIT_RADIUS, "resolution": resolution, "names": names,
                     "train": train, "test": test, "shapes": shapes}
-        _write_json(root / MANIFEST, manifest)
-    except BaseException:
-        for path in written:
-            path.unlink(missing_ok=True)
-        raise
+        _write_json(build / MANIFEST, manifest)
     progress.update("generating", 1.0, f"{count} shapes")
-    return Collection(root, manifest)
+    return Collection(Path(out), manifest)
 
 
 # -- import ------------------------------------------------------------------------------------
@@ -794,12 +965,16 @@ def _import_one(path: Path, seed: int, progress) -> tuple[Mesh, dict]:
 
 
 def _import_name(stem: str, taken: set[str]) -> str:
-    base = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)[:100].strip("._-") or "shape"
+    """A shape name from a file name: letters and digits of every script kept (``ü.ply`` is
+    ``ü``, ``椅子.stl`` is ``椅子``; NFC, as macOS stores names decomposed), anything else
+    turned into ``_``; names differing only in case get a number."""
+    stem = unicodedata.normalize("NFC", stem)
+    base = re.sub(r"[^\w.-]", "_", stem)[:100].strip("._-") or "shape"
     name, i = base, 1
-    while name.lower() in taken:
+    while name.casefold() in taken:
         i += 1
         name = f"{base}_{i}"
-    taken.add(name.lower())
+    taken.add(name.casefold())
     return name
 
 
@@ -811,11 +986,14 @@ def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=
     components turned outwards, and checked: a mesh that is empty, degenerate, flat, too big,
     or so open or inconsistently oriented that the winding number cannot tell inside from
     outside is refused with an error naming it. Names come from the file names; ``seed``
-    draws the split. Like :func:`generate`, a failed import leaves no collection behind."""
+    draws the split. Files whose names begin with a dot (macOS's ``._chair.ply``, hidden files)
+    are skipped. Like :func:`generate`, the collection is swapped in only when complete: a
+    failed or interrupted import leaves whatever was at ``out`` untouched."""
     src = Path(src)
     if not src.is_dir():
         raise SDFReconError(f"the folder to import, {src}, does not exist or is not a folder.")
-    files = sorted(p for p in src.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    files = sorted(p for p in src.iterdir() if p.suffix.lower() in MESH_SUFFIXES
+                   and not p.name.startswith(".") and p.is_file())
     if not files:
         raise SDFReconError(f"the folder {src} holds no mesh files ({', '.join(MESH_SUFFIXES)}).")
     if len(files) > MAX_SHAPES:
@@ -826,19 +1004,16 @@ def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=
     progress = ensure(progress)
     if Path(out).resolve() == src.resolve():
         raise SDFReconError("the output folder must not be the folder being imported.")
-    root = _prepare_out(out, overwrite)
     taken: set[str] = set()
     names: list[str] = []
     shapes: dict[str, dict] = {}
-    written: list[Path] = []
-    try:
+    with _building(out, overwrite) as build:
         for i, path in enumerate(files):
             progress.update("importing", i / len(files), f"{path.name} ({i + 1} of "
                             f"{len(files)})")
             mesh, record = _import_one(path, seed, progress)
             name = _import_name(path.stem, taken)
-            target = root / f"{name}.ply"
-            written.append(target)
+            target = build / f"{name}.ply"
             write_mesh(target, mesh)
             record.update(file=target.name, sha256=_sha256(target))
             names.append(name)
@@ -848,13 +1023,9 @@ def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=
                     "family": None, "seed": seed, "test_fraction": fraction,
                     "unit_radius": UNIT_RADIUS, "source_folder": str(src.resolve()),
                     "names": names, "train": train, "test": test, "shapes": shapes}
-        _write_json(root / MANIFEST, manifest)
-    except BaseException:
-        for path in written:
-            path.unlink(missing_ok=True)
-        raise
+        _write_json(build / MANIFEST, manifest)
     progress.update("importing", 1.0, f"{len(names)} shapes")
-    return Collection(root, manifest)
+    return Collection(Path(out), manifest)
 
 
 # -- load ------------------------------------------------------------------------------------
@@ -887,7 +1058,7 @@ def _validate(path: Path, data) -> dict:
     for name in names:
         if not isinstance(name, str) or not _NAME.match(name):
             raise _bad(path, f"the shape name {str(name)[:40]!r} is not a plain file name")
-    if len({n.lower() for n in names}) != len(names):
+    if len({n.casefold() for n in names}) != len(names):
         raise _bad(path, "a shape name appears twice")
     train, test = data.get("train"), data.get("test")
     if not isinstance(train, list) or not isinstance(test, list) or \
@@ -936,7 +1107,8 @@ def load(folder) -> Collection:
     path = root / MANIFEST
     if not path.is_file():
         raise InputFileError(path, f"not found: {root} is not a shape collection (it has no "
-                             f"{MANIFEST}). Make one with generate() or import_folder().")
+                             f"{MANIFEST}). Make one with 'collection generate' or "
+                             "'collection import'.")
     size = path.stat().st_size
     if size > MAX_MANIFEST_BYTES:
         raise InputFileError(path, f"is {size} bytes, more than a collection manifest can be "
@@ -1066,8 +1238,8 @@ def samples(collection: Collection, names: str | Sequence[str],
         progress.update("sampling", i * share, f"{name} ({i + 1} of {len(wanted)})")
         sha = checked_sha256(collection, name)
         key = _sample_key(record, sha, count, seed)
-        cache = collection.sample_path(name)
-        cached = _read_cache(cache, key, count)
+        cached, cache = collection.find_cache(SAMPLES_DIR, name,
+                                              lambda p, k=key: _read_cache(p, k, count))
         if cached is None:
             cached = _compute_samples(collection.mesh(name), record["sign"], count, seed, name,
                                       progress, i * share, share)

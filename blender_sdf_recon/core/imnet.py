@@ -595,8 +595,8 @@ def voxel_samples(collection, names, resolutions=(16, 32, 64), seed: int = 0,
         record = collection.record(name)
         sha = checked_sha256(collection, name)
         key = _voxel_key(sha, resolutions, seed, record["sign"])
-        cache = collection.root / VOXEL_DIR / f"{name}.npz"
-        sv = _read_voxels(cache, key, resolutions)
+        sv, cache = collection.find_cache(VOXEL_DIR, name,
+                                          lambda p, k=key: _read_voxels(p, k, resolutions))
         if sv is None:
             signed = SignedDistance(collection.mesh(name), record["sign"], progress=progress)
             sv = shape_voxels(lambda p, s=signed: s.query(p, progress)[0], resolutions, seed,

@@ -432,8 +432,8 @@ def occupancy_samples(collection, names, count: int = 100_000, seed: int = 0,
         record = collection.record(name)
         key = _sample_key(checked_sha256(collection, name), int(count), int(seed),
                           record["sign"])
-        cache = collection.root / SAMPLE_DIR / f"{name}.npz"
-        got = _read_samples(cache, key, int(count))
+        got, cache = collection.find_cache(SAMPLE_DIR, name,
+                                           lambda p, k=key: _read_samples(p, k, int(count)))
         if got is None:
             signed = SignedDistance(collection.mesh(name), record["sign"], progress=progress)
             got = box_samples(lambda p, s=signed: s.query(p, progress)[0], count, seed, name)

@@ -495,8 +495,8 @@ def target_grids(collection, names, s: SapNetSettings, progress=None) -> dict[st
         progress.update("targets", n / max(1, len(names)),
                         detail=f"{name} ({n + 1} of {len(names)})")
         key = _target_key(checked_sha256(collection, name), s)
-        cache = collection.root / TARGET_DIR / f"{name}.npz"
-        chi = _read_target(cache, key, grid.shape)
+        chi, cache = collection.find_cache(TARGET_DIR, name,
+                                           lambda p, k=key: _read_target(p, k, grid.shape))
         if chi is None:
             chi = target_grid(collection.mesh(name), s, name, progress)
             _write_target(cache, key, chi)
