@@ -53,6 +53,7 @@ class ReconstructionResult:
         """What went wrong without failing the job, for the user to read."""
         found = [self.stats.get("model_save_error"),
                  self.stats.get("cleaning", {}).get("warning"),
+                 self.stats.get("normals", {}).get("warning"),
                  self.stats.get("method_warning")]
         return [w for w in found if w]
 
@@ -68,6 +69,66 @@ def check_not_flat(points: np.ndarray) -> None:
         kind = "on one line" if sv[1] / sv[0] < 1e-7 else "in one plane"
         raise NoSurfaceError(f"no surface found: all points lie {kind}, so they do not enclose "
                              "a volume. A closed surface needs points around a solid.")
+
+
+#: given normals whose share of disagreeing same-sheet neighbours (normals.inconsistency) is
+#: above this are repaired before the reconstruction: the shipped clouds' own normals measure
+#: 0-1.1 %, exact normals of noisy thin shapes up to 7.2 %, 10 % of flipped signs 15-22 % and
+#: random signs (unoriented normals) about 50 % (bench/safety_bench.py, docs/benchmarks.md
+#: "Data safety")
+NORMALS_REPAIR_ABOVE = 0.10
+#: normals still this inconsistent after a repair are estimated from the positions instead:
+#: repaired flips measure at most 0.8 %, repaired random signs 9.7-14 % (same bench)
+NORMALS_ESTIMATE_ABOVE = 0.08
+#: the consistency is measured on at most this many points (seeded subset) of a larger cloud
+NORMALS_CHECK_POINTS = 100_000
+
+
+def normals_consistency(points: np.ndarray, normals: np.ndarray, k: int = 8) -> float:
+    """The share of same-sheet neighbour pairs whose normals disagree
+    (:func:`.normals.inconsistency`), on a seeded subset of a large cloud."""
+    from . import normals as normals_mod
+
+    if len(points) > NORMALS_CHECK_POINTS:
+        keep = np.random.default_rng(0).choice(len(points), NORMALS_CHECK_POINTS, replace=False)
+        points, normals = points[keep], normals[keep]
+    return normals_mod.inconsistency(points, normals, k)
+
+
+def checked_normals(points: np.ndarray, normals: np.ndarray, mode: str, k: int = 8,
+                    progress=None) -> tuple[np.ndarray, dict]:
+    """The normals a reconstruction uses when normals were given (``mode`` "given" or
+    "repair"), and the report. Normals with random signs (PCA normals exported unoriented)
+    give garbage with exit 0, so they are measured first: "given" normals more inconsistent
+    than :data:`NORMALS_REPAIR_ABOVE` are repaired, and normals a repair leaves more
+    inconsistent than :data:`NORMALS_ESTIMATE_ABOVE` are estimated from the positions instead;
+    ``report["warning"]`` then says what was done (the CLI prints it, Blender reports it)."""
+    from . import normals as normals_mod
+
+    progress = ensure(progress)
+    measured = normals_consistency(points, normals, k)
+    if mode == "given" and measured <= NORMALS_REPAIR_ABOVE:
+        return normals, {"mode": "given", "inconsistent": measured}
+    repaired, report = normals_mod.repair(points, normals, k, progress)
+    after = normals_consistency(points, repaired, k)
+    report["inconsistent_after"] = after
+    what = (f"{100 * measured:.1f}% of neighbouring normals pointed to opposite sides "
+            "(unoriented normals?)")
+    if after <= NORMALS_ESTIMATE_ABOVE:
+        if mode == "given":
+            report.update(automatic=True, warning=(
+                f"{what}; they were repaired automatically ({report['flipped']:,} flipped, "
+                f"{100 * after:.1f}% disagree now). Use Repair or Estimate Normals "
+                "(--repair-normals, --estimate-normals) to choose yourself"))
+        return repaired, report
+    progress.update("normals", 0.1, detail="estimating (the given normals are inconsistent)")
+    estimated, report = normals_mod.estimate_oriented(points, k, progress)
+    report.update(fallback_from=mode, inconsistent_given=measured, inconsistent_repaired=after,
+                  warning=(f"{what}, and {100 * after:.1f}% still did after repairing them, so "
+                           "the normals were estimated from the positions instead (as "
+                           "--estimate-normals does); give consistently oriented normals to "
+                           "use your own"))
+    return estimated, report
 
 
 def _provisional_grid(points: np.ndarray, settings):
@@ -129,7 +190,11 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
                              "outliers and duplicates; at least 4 are needed.")
     check_not_flat(points)
     t0 = time.perf_counter()
-    if settings.normals != "given":
+    if method.needs_normals and normals is not None and settings.normals in ("given", "repair"):
+        progress.update("normals", 0.0)
+        normals, stats["normals"] = checked_normals(points, normals, settings.normals,
+                                                    settings.normal_neighbors, progress)
+    elif settings.normals != "given":
         from . import normals as normals_mod
 
         progress.update("normals", 0.0)
