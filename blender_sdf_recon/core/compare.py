@@ -42,6 +42,7 @@ import numpy as np
 
 from .errors import NoSurfaceError, SDFReconError
 from .progress import ensure
+from .safeio import atomic_write, write_json, write_text
 from .spacefile import learned_settings
 
 METHODS = ("poisson", "neural", "sap")
@@ -118,6 +119,55 @@ def _check_noises(noises) -> list[float]:
     if not out:
         raise SDFReconError("give at least one noise level (--noise 0.005).")
     return out
+
+
+def _whole(flag: str, value, least: int, most: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or \
+            not least <= int(value) <= most:
+        raise SDFReconError(f"{flag} is {value}; give a whole number from {least:,} to "
+                            f"{most:,}.")
+    return int(value)
+
+
+#: points per input cloud: enough for every row to reconstruct a surface
+MIN_POINTS, MAX_POINTS = 16, 1_000_000
+
+
+def check_options(collection, models, noises, methods, preset: str = "fast", points=3000,
+                  resolution=128, iterations=400, samples=30_000, emd_samples=2000,
+                  shapes=None, epochs=None, given=None, model_overrides=None,
+                  max_memory_gb: float = 8.0) -> None:
+    """Every option of :func:`run`, checked before any work (a training may take hours): the
+    counts and their ranges, the grid's and the scores' memory, every model's preset and
+    overrides, the noise levels and the rows, and that the collection has the shapes needed."""
+    from . import spaces
+    from .grid import check_memory
+    from .metrics import check_evaluate_memory
+
+    _whole("--points", points, MIN_POINTS, MAX_POINTS)
+    _whole("--resolution", resolution, 8, 2048)
+    check_memory(spaces.unit_grid(int(resolution)), True, max_memory_gb)
+    _whole("--iterations", iterations, 1, 1_000_000)
+    check_evaluate_memory(samples, emd_samples, max_memory_gb)
+    if shapes is not None:
+        _whole("--shapes", shapes, 1, 1_000_000)
+    if epochs is not None:
+        _whole("--epochs", epochs, 1, 1_000_000)
+    noises = _check_noises(noises)
+    plan(models, noises, methods)
+    for model_id in models:
+        model = spaces.get(model_id)
+        if (given or {}).get(model_id):
+            continue
+        values = dict((model_overrides or {}).get(model_id) or {})
+        if trains_per_noise(model):
+            values["noise"] = noises[0]
+        model.preset(preset, **values)
+    if not list(collection.test):
+        raise SDFReconError(f"the collection {collection.root} has no test shapes; make one "
+                            "with a test fraction above 0.")
+    if not collection.train and any(not (given or {}).get(m) for m in models):
+        raise SDFReconError(f"the collection {collection.root} has no training shapes.")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -259,6 +309,10 @@ def run(collection, models=("deepsdf", "onet", "sap"), noises=(0.005, 0.025),
     from .pointio import write_mesh
 
     progress = ensure(progress)
+    check_options(collection, models, noises, methods, preset=preset, points=points,
+                  resolution=resolution, iterations=iterations, samples=samples,
+                  emd_samples=emd_samples, shapes=shapes, given=given,
+                  model_overrides=model_overrides)
     noises = _check_noises(noises)
     rows = plan(models, noises, methods)
     for model_id in models:
@@ -284,9 +338,7 @@ def run(collection, models=("deepsdf", "onet", "sap"), noises=(0.005, 0.025),
     keys = results.setdefault("_keys", {})
 
     def save():
-        tmp = store.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(results, indent=1, default=float))
-        tmp.replace(store)
+        write_json(store, results, default=float)
 
     models_info = {}
     loaded = {}
@@ -401,14 +453,14 @@ def write_tables(report: Report, test, collection=None, points: int = 3000,
                  resolution: int = 128) -> tuple[Path, Path, Path]:
     out = report.out
     md = out / "table.md"
-    md.write_text(markdown(report, collection, points, resolution))
+    write_text(md, markdown(report, collection, points, resolution))
     table_csv = out / "table.csv"
-    with table_csv.open("w", newline="") as fh:
+    with atomic_write(table_csv, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(report.table[0]))
         w.writeheader()
         w.writerows(report.table)
     per_shape = out / "per_shape.csv"
-    with per_shape.open("w", newline="") as fh:
+    with atomic_write(per_shape, "w", newline="") as fh:
         names = ["row", "shape", "chamfer_l2", "emd", "normal_consistency", "faces", "seconds",
                  "residual", "failed", "error"]
         w = csv.DictWriter(fh, fieldnames=names, extrasaction="ignore")
@@ -417,5 +469,5 @@ def write_tables(report: Report, test, collection=None, points: int = 3000,
             for name in test:
                 value = report.result(row, name) or {}
                 w.writerow({"row": row.key, "shape": name, **value})
-    (out / "models.json").write_text(json.dumps(report.models, indent=1, default=float))
+    write_json(out / "models.json", report.models, default=float)
     return md, table_csv, per_shape

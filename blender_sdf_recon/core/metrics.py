@@ -92,6 +92,51 @@ def as_surface(obj):
     raise TypeError(f"cannot use {type(obj).__name__} as a surface")
 
 
+#: memory per surface sample of :func:`evaluate` (both surfaces' samples, normals, distances
+#: and the closest-point queries; measured 167 B per sample between 1 M and 2 M samples on a
+#: sphere, bench/safety_bench.py "Memory of the metrics"), and per entry of EMD's dense cost
+#: matrix (8 B of float64: measured 8.0 B at 4,000 and 8,000 points), with headroom
+BYTES_PER_SAMPLE = 200
+BYTES_PER_EMD_PAIR = 9
+#: what the imports, the mesh and its distance tree take besides
+METRICS_SLACK_BYTES = 256 << 20
+
+
+def evaluate_memory(samples: int, emd_samples: int) -> int:
+    """The estimated peak of :func:`evaluate` with these counts, in bytes."""
+    k = min(int(emd_samples), int(samples))
+    return BYTES_PER_SAMPLE * int(samples) + BYTES_PER_EMD_PAIR * k * k + METRICS_SLACK_BYTES
+
+
+def check_evaluate_memory(samples: int, emd_samples: int, limit_gb: float = 8.0,
+                          flags=("--samples", "--emd-samples")) -> int:
+    """Refuse sample counts whose memory (:func:`evaluate_memory`) exceeds ``limit_gb`` or 90 %
+    of the free memory, before any work; returns the estimate. ``flags`` name the two counts
+    in the message."""
+    from .grid import available_memory, format_bytes
+
+    for name, value, least in ((flags[0], samples, 1), (flags[1], emd_samples, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise SDFReconError(f"{name} is {value}; give a whole number of at least {least}.")
+    if not (isinstance(limit_gb, (int, float)) and np.isfinite(limit_gb) and limit_gb > 0):
+        raise SDFReconError(f"the memory limit is {limit_gb}; give a number of GB above 0.")
+    need = evaluate_memory(samples, emd_samples)
+    k = min(int(emd_samples), int(samples))
+    detail = (f"{format_bytes(BYTES_PER_SAMPLE * int(samples))} for {int(samples):,} samples per "
+              f"surface, {format_bytes(BYTES_PER_EMD_PAIR * k * k)} for the {k:,} x {k:,} EMD "
+              "matrix")
+    limit = limit_gb * 1024**3
+    avail = available_memory()
+    if need > limit or (avail is not None and need > 0.9 * avail):
+        bound = (f"the limit of {format_bytes(limit)}" if need > limit else
+                 f"the {format_bytes(avail)} free")
+        raise SDFReconError(f"scoring with {flags[0]} {int(samples):,} and {flags[1]} "
+                            f"{int(emd_samples):,} needs about {format_bytes(need)} of memory "
+                            f"({detail}), more than {bound}. Lower {flags[0]} (100,000 is "
+                            f"plenty) or {flags[1]} (2,000), or raise --max-memory-gb.")
+    return need
+
+
 def earth_movers_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Mean distance of the optimal one-to-one matching between two equal-size point sets."""
     from scipy.optimize import linear_sum_assignment

@@ -723,6 +723,14 @@ def _meta_fields(p: Path, meta) -> dict:
         lo, hi = _finite(meta["bounds"][0], 3), _finite(meta["bounds"][1], 3)
         if not (lo <= hi).all():
             raise ValueError("its bounds are inverted")
+        # the training points lie within `scale` of `center` (see normalisation), and so
+        # does their box: bounds beyond it (±1e30) would mesh nothing but a few huge cells
+        slack = 0.01 * scale + 1e-9 * float(np.abs(center).max())
+        if (lo < center - scale - slack).any() or (hi > center + scale + slack).any():
+            raise ValueError(f"its stored bounds {lo.tolist()} to {hi.tolist()} lie outside "
+                             f"the region its decoder was trained on (within {scale:.6g} of "
+                             f"{center.tolist()}); the file was damaged or edited, so train "
+                             "the decoder again")
         padding = float(_finite(meta.get("padding", 0.1)))
         if not 0.0 <= padding <= 2.0:
             raise ValueError(f"padding {padding} is outside 0..2")

@@ -402,7 +402,9 @@ def _resolve(folder: Path, name: str) -> Path:
 def mesh_files(folder, label: str = "mesh") -> list[Path]:
     """The mesh files of a folder that :func:`evaluate_dirs` uses: those its ``collection.json``
     names (the "test" list, else "names"; an entry without an extension finds ``name.ply`` or
-    ``name.obj``), or, without such a list, every ``.ply`` / ``.obj`` file, sorted by name."""
+    ``name.obj``); else, in a folder of results (``space generate``), those its
+    ``outputs.json`` lists (refused when that run did not finish); else every ``.ply`` /
+    ``.obj`` file, sorted by name."""
     p = Path(folder)
     if not p.exists():
         raise SDFReconError(f"the {label} folder {p} does not exist.")
@@ -411,6 +413,20 @@ def mesh_files(folder, label: str = "mesh") -> list[Path]:
     names = _listed_names(p)
     if names is not None:
         return [_resolve(p, n) for n in names]
+    from .safeio import read_outputs
+
+    listed = read_outputs(p)  # a folder of results: only what the last run wrote
+    if listed is not None:
+        files = [p / n for n in listed if Path(n).suffix.lower() in MESH_SUFFIXES]
+        missing = [f.name for f in files if not f.is_file()]
+        if missing:
+            raise SDFReconError(f"{p / 'outputs.json'} lists {', '.join(missing[:3])}, which "
+                                f"{'is' if len(missing) == 1 else 'are'} missing; run the "
+                                "command that wrote the folder again.")
+        if not files:
+            raise SDFReconError(f"the {label} folder {p}: its last run wrote no meshes (see "
+                                "outputs.json).")
+        return files
     files = sorted((f for f in p.iterdir()
                     if f.suffix.lower() in MESH_SUFFIXES and f.is_file()), key=lambda f: f.name)
     if not files:
@@ -418,8 +434,33 @@ def mesh_files(folder, label: str = "mesh") -> list[Path]:
     return files
 
 
+#: memory per sampled point per shape of the set metrics (the cloud, its KD-tree and its
+#: reordered copy: measured 74-99 B, bench/safety_bench.py "Memory of the metrics")
+SET_BYTES_PER_POINT = 110
+SET_SLACK_BYTES = 256 << 20
+
+
+def check_set_memory(shapes: int, samples: int, limit_gb: float = 8.0) -> int:
+    """Refuse ``samples`` points on each of ``shapes`` shapes when the estimate exceeds
+    ``limit_gb`` or 90 % of the free memory; returns the estimate in bytes."""
+    from .grid import available_memory, format_bytes
+
+    samples = _check_count("--samples", samples, 1)
+    need = SET_BYTES_PER_POINT * int(shapes) * samples + SET_SLACK_BYTES
+    limit = limit_gb * 1024**3
+    avail = available_memory()
+    if need > limit or (avail is not None and need > 0.9 * avail):
+        bound = (f"the limit of {format_bytes(limit)}" if need > limit else
+                 f"the {format_bytes(avail)} free")
+        raise SDFReconError(f"--samples {samples:,} on each of {shapes:,} shapes needs about "
+                            f"{format_bytes(need)} of memory, more than {bound}. Lower "
+                            f"--samples (the literature uses {DEFAULT_SET_SAMPLES:,}) or raise "
+                            "--max-memory-gb.")
+    return need
+
+
 def evaluate_dirs(gen_dir, ref_dir, samples: int = DEFAULT_SET_SAMPLES, seed: int = 0,
-                  progress=None) -> dict:
+                  progress=None, max_memory_gb: float = 8.0) -> dict:
     """:func:`evaluate_sets` on the meshes of two folders (see :func:`mesh_files` for which).
 
     Each mesh is read and sampled at once (memory holds the samples, not the meshes); the
@@ -437,6 +478,7 @@ def evaluate_dirs(gen_dir, ref_dir, samples: int = DEFAULT_SET_SAMPLES, seed: in
     samples = _check_count("samples", samples, 1)
     seed = _check_count("seed", seed, 0)
     files = [mesh_files(gen_dir, "generated"), mesh_files(ref_dir, "reference")]
+    check_set_memory(len(files[0]) + len(files[1]), samples, max_memory_gb)
     total, done = len(files[0]) + len(files[1]), 0
     clouds: list[list[np.ndarray]] = [[], []]
     for which, paths in enumerate(files):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,10 +112,13 @@ def kind_of(path) -> str:
 
 def load(path, device: str = "cpu"):
     """Load any registered kind of space file; returns ``(model record, space)``."""
+    from ..safeio import check_regular
+
     p = Path(path)
-    if not p.is_file():
+    if not os.path.exists(p):
         raise SDFReconError(f"no shape-space file at {p}. Train one with 'python -m "
                             "blender_sdf_recon space train DIR --out FILE'.")
+    check_regular(p, "shape-space file", ModelFileError)
     model = get(kind_of(p))
     missing = model.missing()
     if missing:
