@@ -49,6 +49,38 @@ def _no_huge_page_advice() -> None:
 
 _no_huge_page_advice()
 
+
+def _stop_while_starting() -> None:
+    """SIGTERM or SIGHUP before the command line has set up its own handling (while numpy and
+    the package load): nothing was written yet, so one line and the signal's exit code."""
+    import signal
+
+    def stop(signum, frame):
+        try:
+            print(f"error: terminated by {signal.Signals(signum).name} while starting; nothing "
+                  "was written", file=sys.stderr, flush=True)
+        except OSError:
+            pass
+        raise SystemExit(128 + signum)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), stop)
+
+
+_stop_while_starting()
+
 from .cli import main  # noqa: E402
 
-raise SystemExit(main())
+_code = main()
+if _code > 128:
+    # stopped by a signal (or Ctrl-C) in the middle of the work: a helper thread may still be
+    # inside numpy or scipy (progress.cancellable), and finalising the interpreter under it can
+    # crash (a segmentation fault instead of the exit code). Outputs and temporaries were
+    # already dealt with, so leave at once.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    import os
+
+    os._exit(_code)
+raise SystemExit(_code)

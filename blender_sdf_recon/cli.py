@@ -11,6 +11,7 @@ one-line ``error: ...`` on stderr and exit code 1 (2 for a bad command line).
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
 import time
@@ -29,6 +30,7 @@ S = import_module(__package__ + ".core.settings")
 clean = import_module(__package__ + ".core.clean")
 pointio = import_module(__package__ + ".core.pointio")
 methods = import_module(__package__ + ".core.methods")
+safeio = import_module(__package__ + ".core.safeio")
 
 
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +52,19 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
 
 def settings_from_args(ns: argparse.Namespace) -> S.ReconstructionSettings:
     given = {k: v for k, v in vars(ns).items() if v is not None}
+    if given.get("neural.load_model"):
+        # a saved decoder brings its own settings: an option that would change the training
+        # would be silently ignored, so it is refused by name
+        meta = S.GROUPS["neural"].__dataclass_fields__
+        ignored = [S.option(key.partition(".")[2], meta[key.partition(".")[2]].metadata)
+                   for key in given if key.startswith("neural.")
+                   and key.partition(".")[2] not in LOAD_MODEL_KEEPS]
+        if ignored:
+            raise core.SDFReconError(f"{', '.join(ignored)} would change the training, but "
+                                     "--load-model uses a decoder already trained (with its "
+                                     "own settings); drop "
+                                     f"{'it' if len(ignored) == 1 else 'them'}, or train a new "
+                                     "decoder without --load-model.")
     if given.pop("estimate_normals", False):
         given["normals"] = "estimate"
     if given.pop("repair_normals", False):
@@ -74,6 +89,10 @@ def settings_from_args(ns: argparse.Namespace) -> S.ReconstructionSettings:
             if key in given:
                 setattr(sub, f.name, given[key])
     return S.validate(settings)
+
+
+#: neural options that still mean something beside --load-model (where it runs)
+LOAD_MODEL_KEEPS = ("load_model", "device", "threads")
 
 
 def _echo(line: str) -> None:
@@ -101,9 +120,18 @@ def cmd_reconstruct(ns) -> int:
         pointio.check_output(own.save_model, (".pt", ".safetensors"))
     if ns.blend:
         pointio.check_output(ns.blend, (".blend",))
+    # no output may be one of the inputs (the same path, ./x, a link to it)
+    inputs = [("the input", ns.input)]
+    for group in ([own] if own is not None else []):
+        for f, meta in S.iter_fields(type(group)):
+            if meta.get("subtype") == "FILE_PATH" and f.name != "save_model":
+                inputs.append((S.option(f.name, meta), getattr(group, f.name)))
+    safeio.refuse_same([("--out", out), ("--blend", ns.blend),
+                        ("--save-model", getattr(own, "save_model", ""))], inputs)
     t0 = time.perf_counter()
     cloud = core.read_points(ns.input, require_normals=settings.normals != "estimate"
                              and methods.get(settings.method).needs_normals)
+    _print_warnings(cloud)
     progress = core.Progress(echo=None if ns.quiet else _echo)
     result = core.reconstruct(cloud.points, cloud.normals, settings, progress)
     core.write_mesh(out, result.mesh)
@@ -115,6 +143,8 @@ def cmd_reconstruct(ns) -> int:
     cleaning = result.stats.get("cleaning", {})
     if cleaning.get("warning"):
         print(f"warning: {cleaning['warning']}", file=sys.stderr)
+    if result.stats.get("normals", {}).get("warning"):
+        print(f"warning: {result.stats['normals']['warning']}", file=sys.stderr)
     cleaned = clean.summary(cleaning)
     if cleaned and not ns.json:
         print(f"points: {cleaned} ({cleaning['points']:,} of {len(cloud):,} used)")
@@ -148,8 +178,18 @@ def _check_out(out) -> Path:
     return pointio.check_output(out, (".ply", ".obj"))
 
 
+def _print_warnings(cloud) -> None:
+    for line in getattr(cloud, "warnings", None) or []:
+        print(f"warning: {line}", file=sys.stderr)
+
+
 def cmd_remesh(ns) -> int:
     out = _check_out(ns.out)  # resolution and padding are validated like every setting
+    if not 8 <= ns.resolution <= 2048:
+        raise core.SDFReconError(f"--resolution is {ns.resolution}; remesh needs 8 to 2048 "
+                                 "('auto' needs points to measure, and a saved decoder has "
+                                 "none).")
+    safeio.refuse_same([("--out", out)], [("the model file", ns.model)])
     progress = core.Progress(echo=None if ns.quiet else _echo)
     result = core.remesh(ns.model, resolution=ns.resolution, padding=ns.padding,
                          adaptive=ns.adaptive, device=ns.device, progress=progress)
@@ -182,12 +222,17 @@ def parse_tau(text: str | None) -> tuple[float | None, float]:
 
 def cmd_evaluate(ns) -> int:
     metrics = import_module(__package__ + ".core.metrics")
+    metrics.check_evaluate_memory(ns.samples, ns.emd_samples, ns.max_memory_gb)
     mesh = core.read_mesh(ns.mesh)
     if mesh.num_faces == 0:
         raise core.SDFReconError(f"'{ns.mesh}' has no faces.")
     reference = metrics.parse_reference(ns.gt)
     tau, tau_rel = parse_tau(ns.tau)
-    inputs = core.read_points(ns.input, require_normals=False).points if ns.input else None
+    inputs = None
+    if ns.input:
+        cloud = core.read_points(ns.input, require_normals=False)
+        _print_warnings(cloud)
+        inputs = cloud.points
     m = metrics.evaluate(mesh, reference, samples=ns.samples, tau=tau, tau_rel=tau_rel,
                          emd_samples=ns.emd_samples, seed=ns.seed, input_points=inputs)
     if ns.json:
@@ -349,6 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--input", help="the input point cloud, to add the distances from the input "
                     "points to the reconstruction")
     ev.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
+    ev.add_argument("--max-memory-gb", type=float, default=S.ReconstructionSettings().max_memory_gb,
+                    help="refuse sample counts whose estimated memory exceeds this (default: "
+                    f"{S.ReconstructionSettings().max_memory_gb:g})")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=cmd_evaluate)
 
@@ -409,13 +457,33 @@ def blender_argv(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
+    restore = safeio.install_signal_handlers()
     try:
         return ns.func(ns)
+    except KeyboardInterrupt as exc:
+        if not isinstance(exc, safeio.Terminated) and safeio.stop_signal():
+            exc = safeio.Terminated(safeio.stop_signal())  # interrupted after the grace time
+        if not isinstance(exc, safeio.Terminated) or exc.name == "SIGINT":
+            safeio.remove_live_temporaries()
+            print("error: interrupted; no output was left half-written", file=sys.stderr)
+            return 130
+        # SIGTERM (kill, systemd, containers) or SIGHUP (a closed terminal): like Ctrl-C
+        safeio.remove_live_temporaries()
+        try:
+            print(f"error: terminated by {exc.name}; no output was left half-written",
+                  file=sys.stderr, flush=True)
+        except OSError:  # SIGHUP: the terminal may be gone
+            pass
+        return exc.exit_code
     except core.SDFReconError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:  # e.g. an output folder that is read-only
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        if exc.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+            print(f"error: the disk is full (no space left on the device){where}; free some "
+                  "space or write to another disk.", file=sys.stderr)
+            return 1
         print(f"error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
     except MemoryError:
@@ -426,9 +494,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: this command needs the '{exc.name}' package, which is not installed "
               "here (run ./scripts/setup.sh, or use Blender's Python).", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
     except Exception as exc:  # a bug: still one line (the traceback with --debug)
         if getattr(ns, "debug", False):
             import traceback
@@ -437,6 +502,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: internal error: {type(exc).__name__}: {exc} (run again with --debug "
               "for the traceback, and please report it)", file=sys.stderr)
         return 1
+    finally:
+        restore()
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from pathlib import Path
 _pkg = __package__
 core = import_module(_pkg + ".core")
 spec = import_module(_pkg + ".core.spec")
+safeio = import_module(_pkg + ".core.safeio")
 
 
 def _echo(line: str) -> None:
@@ -121,6 +122,9 @@ def cmd_space_train(ns) -> int:
                                  "installed in this Python.")
     out = pointio.check_output(ns.out, (".safetensors", ".pt"))
     coll = collection.load(ns.collection)
+    safeio.refuse_same([("--out", out)], [("the collection's manifest",
+                                           coll.root / collection.MANIFEST)]
+                       + [(f"the collection's mesh {n}", coll.path(n)) for n in coll.names])
     if not coll.train:
         raise core.SDFReconError(f"the collection {ns.collection} has no training shapes.")
     t0 = time.perf_counter()
@@ -156,6 +160,8 @@ def _code_for(model, space, what: str, ns, progress):
 
     prior = import_module(_pkg + ".core.methods.prior")
     cloud = core.read_points(path, require_normals=False)
+    for line in cloud.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     points = cloud.points
     centre, scale = (np.zeros(3), 1.0) if ns.frame == "space" else prior.fit_frame(points)
     code, info = model.fit(space, (points - centre) / scale, cloud.normals,
@@ -173,8 +179,12 @@ def cmd_space_interpolate(ns) -> int:
     if ns.steps < 2 or ns.steps > 1000:
         raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
                                  "included).")
-    out = Path(ns.out)
-    out.mkdir(parents=True, exist_ok=True)
+    names = [f"step_{i:03d}.ply" for i in range(ns.steps)] + ["interpolation.json"]
+    folder = _results_folder(ns, "space interpolate", r"^step_\d{3,}\.ply$",
+                             "interpolation.json", names,
+                             [("the space file", ns.space), ("--from", ns.source),
+                              ("--to", ns.target)])
+    out = folder.root
     progress = _progress(ns)
     model, space = spaces.load(ns.space, ns.device)
     model.check_latent("interpolation")
@@ -187,7 +197,7 @@ def cmd_space_interpolate(ns) -> int:
         mesh = spaces.mesh_of(model, space, code, ns.resolution,
                               progress=import_module(_pkg + ".core.progress").CheckOnly(progress),
                               min_piece=ns.min_piece)
-        path = out / f"step_{i:03d}.ply"
+        path = folder.path(f"step_{i:03d}.ply")
         core.write_mesh(path, mesh)
         rows.append({"step": i, "t": i / (len(codes) - 1), "file": str(path),
                      "faces": mesh.num_faces, "components": mesh.component_count(),
@@ -195,7 +205,8 @@ def cmd_space_interpolate(ns) -> int:
     summary = {"out": str(out), "from": info_a, "to": info_b, "steps": rows,
                "single_closed_component": sum(r["components"] == 1 and r["closed"]
                                               for r in rows)}
-    (out / "interpolation.json").write_text(json.dumps(summary, indent=1, default=float))
+    safeio.write_json(folder.path("interpolation.json"), summary, default=float)
+    folder.finish()
     if ns.json:
         print(json.dumps(summary, default=float))
     else:
@@ -207,6 +218,17 @@ def cmd_space_interpolate(ns) -> int:
     return 0
 
 
+def _results_folder(ns, command: str, pattern: str, summary: str, names, inputs):
+    """The --out folder of a command that writes a folder of results, checked before any
+    work: every name can be created there, none of them is an input, and a result file no
+    earlier run recorded is refused (see :class:`.safeio.OutputFolder`)."""
+    folder = safeio.OutputFolder(ns.out, command, pattern, legacy=summary)
+    folder.check(names)
+    safeio.refuse_same([("--out", folder.root / n) for n in names + [safeio.OUTPUTS_MANIFEST]],
+                       [(label, path) for label, path in inputs if Path(path).exists()])
+    return folder
+
+
 def cmd_space_train_gan(ns) -> int:
     spaces = import_module(_pkg + ".core.spaces")
     imnet = import_module(_pkg + ".core.imnet")
@@ -215,6 +237,7 @@ def cmd_space_train_gan(ns) -> int:
              if k.startswith("gan.") and v is not None}
     settings = imnet.gan_preset(ns.preset, **given)
     out = pointio.check_output(ns.out, (".safetensors", ".pt"))
+    safeio.refuse_same([("--out", out)], [("the IM-NET space", ns.space)])
     model, space = spaces.load(ns.space, settings.device)
     if model.id != "imnet":
         raise core.SDFReconError(f"{ns.space} is a {model.label} space; IM-GAN trains on the "
@@ -242,7 +265,13 @@ def cmd_space_generate(ns) -> int:
         raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
     if not 1 <= ns.count <= 10000:
         raise core.SDFReconError(f"--count is {ns.count}; give 1 to 10000 shapes.")
+    if not 0 <= ns.seed < 2**32:
+        raise core.SDFReconError(f"--seed is {ns.seed}; give a whole number from 0 to "
+                                 f"{2**32 - 1:,}.")
     grid.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
+    names = [f"shape_{i:03d}.ply" for i in range(ns.count)] + ["generation.json"]
+    folder = _results_folder(ns, "space generate", r"^shape_\d{3,}\.ply$", "generation.json",
+                             names, [("the space file", ns.space)])
     progress = _progress(ns)
     model, space = spaces.load(ns.space, ns.device)
     if not getattr(space, "can_generate", False):
@@ -250,8 +279,7 @@ def cmd_space_generate(ns) -> int:
                if model.id == "imnet" else
                f"only IM-NET spaces get one (IM-GAN), not {model.label} spaces")
         raise core.SDFReconError(f"{ns.space} has no generator; {how}.")
-    out = Path(ns.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = folder.root
     codes = space.generate(ns.count, ns.seed)
     check = import_module(_pkg + ".core.progress").CheckOnly(progress)
     rows = []
@@ -266,7 +294,7 @@ def cmd_space_generate(ns) -> int:
                          "closed": False, "empty": True, "nearest_training_shape": name,
                          "nearest_distance": distance})
             continue
-        path = out / f"shape_{i:03d}.ply"
+        path = folder.path(f"shape_{i:03d}.ply")
         core.write_mesh(path, mesh)
         rows.append({"index": i, "file": str(path), "faces": mesh.num_faces,
                      "components": mesh.component_count(), "closed": mesh.is_closed(),
@@ -276,7 +304,8 @@ def cmd_space_generate(ns) -> int:
                "resolution": ns.resolution, "shapes": rows,
                "single_closed_component": single,
                "empty": sum(bool(r.get("empty")) for r in rows)}
-    (out / "generation.json").write_text(json.dumps(summary, indent=1, default=float))
+    safeio.write_json(folder.path("generation.json"), summary, default=float)
+    folder.finish()  # a shape that came out empty this time leaves no older file behind
     if ns.json:
         print(json.dumps(summary, default=float))
     else:
@@ -319,7 +348,8 @@ def cmd_space_info(ns) -> int:
 def cmd_evaluate_set(ns) -> int:
     setmetrics = import_module(_pkg + ".core.setmetrics")
     result = setmetrics.evaluate_dirs(ns.generated, ns.reference, samples=ns.samples,
-                                      seed=ns.seed, progress=_progress(ns))
+                                      seed=ns.seed, progress=_progress(ns),
+                                      max_memory_gb=ns.max_memory_gb)
     if ns.json:
         print(json.dumps(result, default=lambda v: v if not isinstance(v, Path) else str(v)))
     else:
@@ -354,6 +384,16 @@ def cmd_compare_spaces(ns) -> int:
                                  "--models.")
     overrides = {m: {"epochs": ns.epochs} for m in ns.models} if ns.epochs else None
     coll = collection.load(ns.collection)
+    # every option is checked before hours of training
+    compare.check_options(coll, ns.models, ns.noise, ns.methods, preset=ns.preset,
+                          points=ns.points, resolution=ns.resolution, iterations=ns.iterations,
+                          samples=ns.samples, emd_samples=ns.emd_samples, shapes=ns.shapes,
+                          epochs=ns.epochs, given=given, model_overrides=overrides)
+    out = Path(ns.out)
+    if out.exists() and os.path.samefile(out, coll.root):
+        raise core.SDFReconError(f"--out {out} is the collection's own folder; give the report "
+                                 "a folder of its own.")
+    safeio.refuse_same([("--out", out / "models")], [("the collection", coll.root)])
     if ns.figure:
         try:
             import bpy  # noqa: F401  (the figure is rendered by Blender)
@@ -507,6 +547,8 @@ def add_parsers(sub) -> None:
     es.add_argument("--reference", required=True, help="folder of reference meshes")
     es.add_argument("--samples", type=int, default=2048, help="points per mesh (default: 2048)")
     es.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
+    es.add_argument("--max-memory-gb", type=float, default=8.0, help="refuse --samples whose "
+                    "estimated memory exceeds this (default: 8)")
     es.add_argument("--json", action="store_true", help="print one JSON object")
     es.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
     es.set_defaults(func=cmd_evaluate_set)

@@ -315,7 +315,7 @@ def test_nan_and_inf_settings_are_refused_by_name(shared_data, tmp_path, flag, v
 
 @pytest.mark.parametrize("args, fragment", [
     (["--samples", "-1"], "samples"), (["--samples", "0"], "samples"),
-    (["--emd-samples", "-1"], "emd_samples"), (["--tau", "-1"], "--tau"),
+    (["--emd-samples", "-1"], "--emd-samples"), (["--tau", "-1"], "--tau"),
     (["--tau", "nan%"], "--tau")])
 def test_evaluate_refuses_impossible_counts(tmp_path, args, fragment):
     ball = shapes.reference_mesh("sphere", resolution=16)
