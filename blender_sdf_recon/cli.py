@@ -266,6 +266,11 @@ def cmd_figure(ns) -> int:
         raise core.SDFReconError(f"output '{out}' must end in .png.")
     out.parent.mkdir(parents=True, exist_ok=True)
     pointio.check_output(out, (".png",))
+    # the figure's PNG and its tables beside it never replace an input
+    safeio.refuse_same([("--out", out), ("--out's table", out.with_suffix(".csv")),
+                        ("--out's table", out.with_suffix(".md"))],
+                       [("an input", p) for p in inputs]
+                       + [("a reference", r) for r in refs if r and Path(r).exists()])
     settings = settings_from_args(ns)
     tau, tau_rel = parse_tau(ns.tau)
     if tau is not None:

@@ -1,6 +1,8 @@
-"""Every reader, fed thousands of mutated files: a valid result or the project's error, never
-another exception, a hang or an unbounded allocation (tests/fuzz_readers.py does the work in
-a process of its own, with a per-case time limit and a capped address space)."""
+"""Every reader, fed thousands of mutated files (space files with lying headers among them): a
+valid result or the project's error, never another exception, a hang or an unbounded
+allocation; and every writer, run concurrently and killed or stopped at random moments: the
+output is always one whole file, never a mixture (tests/fuzz_readers.py does the work in a
+process of its own, with a per-case time limit and a capped address space)."""
 
 import json
 import os
@@ -10,6 +12,7 @@ import sys
 from conftest import ROOT
 
 CASES = 6000
+WRITER_ROUNDS = 300
 
 
 def test_mutated_files_read_or_are_refused(tmp_path):
@@ -25,5 +28,24 @@ def test_mutated_files_read_or_are_refused(tmp_path):
     print(f"fuzz: {summary['cases']} cases {summary['by_kind']}: {summary['read']} read, "
           f"{summary['refused']} refused, {len(summary['failures'])} failures")
     assert summary["cases"] == CASES and set(summary["by_kind"]) >= {"points", "mesh"}
+    if "model" in summary["by_kind"]:  # torch is here: decoders and space files too
+        assert summary["by_kind"]["space"] > 0.05 * CASES
     assert summary["read"] > 0.02 * CASES  # the mutations leave enough files readable
+    assert not summary["failures"], json.dumps(summary["failures"][:3], indent=1)
+
+
+def test_concurrent_and_killed_writers_leave_one_whole_output(tmp_path):
+    out = tmp_path / "writers"
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "fuzz_readers.py"), str(out),
+                           "--writers", str(WRITER_ROUNDS), "--seed", "3"],
+                          capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    print(f"writers: {summary['rounds']} rounds ({summary['collection_rounds']} of a collection"
+          f"), {summary['writers']} writers, {summary['killed']} killed, {summary['stopped']} "
+          f"stopped, {summary['completed']} completed, {len(summary['failures'])} failures")
+    assert summary["rounds"] == WRITER_ROUNDS
+    assert summary["killed"] > 0.1 * summary["writers"] and summary["stopped"] > 0.2 * \
+        summary["writers"] and summary["completed"] > 0.3 * summary["writers"]
     assert not summary["failures"], json.dumps(summary["failures"][:3], indent=1)

@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import sys
@@ -1099,7 +1098,9 @@ def main(argv: list[str] | None = None) -> int:
                             save_path=args.out)
         if rank == 0 and args.history_json is not None:
             args.history_json.parent.mkdir(parents=True, exist_ok=True)
-            args.history_json.write_text(json.dumps(space.history, default=float))
+            from .safeio import write_json
+
+            write_json(args.history_json, space.history, indent=None, default=float)
     except Cancelled:
         return 1
     except SDFReconError as exc:

@@ -765,17 +765,19 @@ def _building(out, overwrite: bool):
     with FolderLock(root, "collection folder"):
         _check_replaceable(root, overwrite)
         _remove_dead_builds(root)
+        build = None
         try:
-            build = Path(tempfile.mkdtemp(dir=root.parent, prefix=_build_name(root, "build-"),
-                                          suffix=TEMP_SUFFIX))
-        except OSError as exc:
-            raise write_error(root, exc) from None
-        try:
+            try:
+                build = Path(tempfile.mkdtemp(dir=root.parent, suffix=TEMP_SUFFIX,
+                                              prefix=_build_name(root, "build-")))
+            except OSError as exc:
+                raise write_error(root, exc) from None
             os.chmod(build, 0o777 & ~_umask())
             yield build
             _swap_in(build, root)
         except BaseException:
-            shutil.rmtree(build, ignore_errors=True)
+            if build is not None:
+                shutil.rmtree(build, ignore_errors=True)
             raise
 
 

@@ -155,6 +155,10 @@ def check_options(collection, models, noises, methods, preset: str = "fast", poi
         _whole("--epochs", epochs, 1, 1_000_000)
     noises = _check_noises(noises)
     plan(models, noises, methods)
+    from .safeio import check_regular
+
+    for model_id, path in (given or {}).items():
+        check_regular(path, f"space file for {model_id} (--space)")
     for model_id in models:
         model = spaces.get(model_id)
         if (given or {}).get(model_id):

@@ -72,13 +72,14 @@ def check_not_flat(points: np.ndarray) -> None:
 
 
 #: given normals whose share of disagreeing same-sheet neighbours (normals.inconsistency) is
-#: above this are repaired before the reconstruction: the shipped clouds' own normals measure
-#: 0-1.1 %, exact normals of noisy thin shapes up to 7.2 %, 10 % of flipped signs 15-22 % and
-#: random signs (unoriented normals) about 50 % (bench/safety_bench.py, docs/benchmarks.md
-#: "Data safety")
+#: above this are repaired before the reconstruction: between the clean clouds (the shipped
+#: ones, and exact normals of noisy thin shapes, the worst) and 10 % of flipped signs, far
+#: below random signs (unoriented normals); bench/safety_bench.py, docs/benchmarks.md
+#: "Data safety"
 NORMALS_REPAIR_ABOVE = 0.10
 #: normals still this inconsistent after a repair are estimated from the positions instead:
-#: repaired flips measure at most 0.8 %, repaired random signs 9.7-14 % (same bench)
+#: above every repaired flip and clean cloud, below every repaired set of random signs (same
+#: bench)
 NORMALS_ESTIMATE_ABOVE = 0.08
 #: the consistency is measured on at most this many points (seeded subset) of a larger cloud
 NORMALS_CHECK_POINTS = 100_000

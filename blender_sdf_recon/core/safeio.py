@@ -445,8 +445,9 @@ def install_signal_handlers():
             _thread.interrupt_main()
 
     def handler(signum, frame):
-        if progress.stop_requested():
-            raise Terminated(signum)  # asked again: at once
+        first = progress.stop_requested()
+        if first:  # asked again, or the grace is over (interrupt_main comes as SIGINT)
+            raise Terminated(first)
         progress.request_stop(signum)
         threading.Thread(target=interrupt_later, name="sdf-recon-stop", daemon=True).start()
 

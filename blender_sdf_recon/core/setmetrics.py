@@ -435,7 +435,8 @@ def mesh_files(folder, label: str = "mesh") -> list[Path]:
 
 
 #: memory per sampled point per shape of the set metrics (the cloud, its KD-tree and its
-#: reordered copy: measured 74-99 B, bench/safety_bench.py "Memory of the metrics")
+#: reordered copy: 74-99 B with the fixed part, 64 B at the margin; bench/safety_bench.py,
+#: docs/benchmarks.md "Data safety")
 SET_BYTES_PER_POINT = 110
 SET_SLACK_BYTES = 256 << 20
 
