@@ -347,6 +347,10 @@ def cmd_space_info(ns) -> int:
 
 def cmd_evaluate_set(ns) -> int:
     setmetrics = import_module(_pkg + ".core.setmetrics")
+    for flag, value, least in (("--samples", ns.samples, 1), ("--seed", ns.seed, 0)):
+        if value < least:
+            raise core.SDFReconError(f"{flag} is {value}; give a whole number of at least "
+                                     f"{least}.")
     result = setmetrics.evaluate_dirs(ns.generated, ns.reference, samples=ns.samples,
                                       seed=ns.seed, progress=_progress(ns),
                                       max_memory_gb=ns.max_memory_gb)

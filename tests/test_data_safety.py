@@ -324,6 +324,22 @@ def test_sigkill_debris_of_a_collection_is_cleared_by_the_next_run(tmp_path, sof
     assert debris(tmp_path) == []
 
 
+def test_the_swap_without_an_atomic_exchange_and_its_repair(tmp_path, sofas, monkeypatch):
+    """Where renameat2 is missing (macOS, Windows, old kernels) the swap is two renames; a run
+    killed between them leaves the old collection under a hidden name, which the next run
+    puts back before it starts."""
+    assert C._exchange(tmp_path / "nothing-a", tmp_path / "nothing-b") is False
+    monkeypatch.setattr(C, "_exchange", lambda a, b: False)
+    C.generate("chair", 2, 1, sofas, resolution=32, overwrite=True)
+    assert C.load(sofas).family == "chair" and debris(tmp_path) == []
+    before = snapshot(sofas)
+    hidden = tmp_path / ".coll.old-abcd1234.tmp"
+    sofas.rename(hidden)  # killed between the two renames
+    with pytest.raises(core.SDFReconError, match="not empty"):
+        C.generate("sofa", 2, 1, sofas, resolution=32)  # put back, then refused: it is there
+    assert snapshot(sofas) == before and debris(tmp_path) == []
+
+
 # --------------------------------------------------------------------------------------------
 # 5. folders of results: a manifest, stale results removed, evaluate-set reads it
 

@@ -763,8 +763,8 @@ def _building(out, overwrite: bool):
     leaves what was at ``out`` untouched."""
     root = _site(out)
     with FolderLock(root, "collection folder"):
+        _remove_dead_builds(root)  # first: an old collection it puts back must be checked too
         _check_replaceable(root, overwrite)
-        _remove_dead_builds(root)
         build = None
         try:
             try:
