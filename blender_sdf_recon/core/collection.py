@@ -8,6 +8,12 @@ File layout of a collection folder ``DIR``::
     DIR/samples/<name>.npz       cached training samples (made on demand by samples()):
                                  arrays "xyz" (M, 3) float32, "sdf" (M,) float32 and "key"
                                  (the JSON of what they were computed from)
+    DIR/onet|sap|voxels/         the ONet, SAP and IM-NET spaces' caches, alike (CACHE_DIRS)
+
+Where DIR cannot be written (read-only storage), the caches go to the user's cache folder
+instead (:func:`user_cache_dir`). A collection is written beside DIR, in a hidden
+``.DIR.build-XXXXXXXX.tmp``, and swapped in when complete, under the lock ``.DIR.lock``
+(:func:`_building`): an interrupted or failed run leaves what was at DIR as it was.
 
 Every mesh is normalised: the centre of its bounding box at the origin, its farthest vertex at
 radius :data:`~.families.UNIT_RADIUS` (just under 1), faces counter-clockwise seen from outside.
