@@ -229,7 +229,7 @@ def test_read_any_mesh_dispatches(tmp_path):
     with pytest.raises(InputFileError, match="unsupported mesh type '.xyz'"):
         read_any_mesh(tmp_path / "m.xyz")
     (tmp_path / "dir.stl").mkdir()
-    with pytest.raises(InputFileError, match="directory"):
+    with pytest.raises(InputFileError, match="is a folder"):
         read_any_mesh(tmp_path / "dir.stl")
 
 
