@@ -109,8 +109,8 @@ def _download(platform: str, python: str, abi: str, target: Path) -> list[Path]:
 
 
 def torch_version() -> str:
-    """The torch release the add-on is tested with: one home, core/torchsetup.py."""
-    text = (PACKAGE / "core" / "torchsetup.py").read_text()
+    """The torch release the add-on is tested with: one home, core/runtime/install.py."""
+    text = (PACKAGE / "core" / "runtime" / "install.py").read_text()
     return re.search(r'^TORCH_VERSION = "([^"]+)"', text, flags=re.M).group(1)
 
 

@@ -29,7 +29,7 @@ CASES = ("tangent", "poisson", "neural")
 
 def worker(method: str, n: int) -> dict:
     from blender_sdf_recon import core
-    from blender_sdf_recon.core import shapes
+    from blender_sdf_recon.core.data import shapes
     from blender_sdf_recon.core.methods.neural import neural_preset
     from blender_sdf_recon.core.progress import Progress
 

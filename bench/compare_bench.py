@@ -4,7 +4,7 @@ collection of bench/space_bench.py (64 train, 16 test; made here when missing).
     .venv/bin/python bench/compare_bench.py [--models deepsdf onet sap] [--noise 0.005 0.025]
                                             [--methods poisson neural sap] [--shapes N] [--doc]
 
-Everything is the command's (``core/compare.py``): each model trained with its fast preset in
+Everything is the command's (``core/eval/compare.py``): each model trained with its fast preset in
 ``out/bench/compare/sofa/models/`` (or reused from there), every test sofa's 3,000-point cloud
 with noise σ, the per-shape methods on the same clouds, the figures. Results are cached in
 ``out/bench/compare/sofa/results.json``, so a second run only adds what is missing. ``--doc``
@@ -19,7 +19,8 @@ import argparse
 from common import ROOT, isolate_blender_profile, update_doc
 from PIL import Image
 
-from blender_sdf_recon.core import collection, compare
+from blender_sdf_recon.core.data import collection
+from blender_sdf_recon.core.eval import compare
 
 SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
 OUT = ROOT / "out" / "bench" / "compare" / "sofa"

@@ -8,7 +8,7 @@
 Issue 16's table. ``--points`` points are drawn area-uniformly (seeded) on a ground-truth mesh,
 each with its face's exact normal: by default the Stanford bunny of ../shared/data/bunny_gt.ply
 (read with the project's own reader, never copied into the repository), or with ``--shape`` a
-shape the project makes itself (core.shapes.reference_mesh). They go to a temporary binary PLY
+shape the project makes itself (core.data.shapes.reference_mesh). They go to a temporary binary PLY
 (positions double, normals float, what core.write_points_ply writes and the CLI reads) and,
 for Open3D, an .npz of the very same values.
 
@@ -26,7 +26,7 @@ bench/setup_open3d.sh). Without ``--rows``/``--args`` the project runs once, at 
 - peak GB: the process's maximum resident set (``ru_maxrss`` of the children of a small
   wrapper process, so the bench's own memory is not carried over through fork), the largest of
   the repeats
-- Chamfer %diag and NC: core.metrics.evaluate with ``--score-samples`` samples on each surface:
+- Chamfer %diag and NC: core.eval.metrics.evaluate with ``--score-samples`` samples on each surface:
   the mean of the two one-sided mean distances (exact point-to-triangle distances, not distances
   between samples) as a percentage of the ground truth's bounding-box diagonal, and the normal
   consistency; beside them the mesh-to-truth error split in two (``near %diag``: the mean over
@@ -57,8 +57,10 @@ import numpy as np
 from common import OPEN3D_PYTHON, ROOT, SHARED, machine, open3d_available, table, update_doc
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import meshio, metrics, shapes
-from blender_sdf_recon.core.mesh import MeshDistance
+from blender_sdf_recon.core.data import shapes
+from blender_sdf_recon.core.eval import metrics
+from blender_sdf_recon.core.io import meshio
+from blender_sdf_recon.core.meshing.mesh import MeshDistance
 
 PROJECT_PYTHON = ROOT / ".venv" / "bin" / "python"
 WORKER = ROOT / "bench" / "open3d_worker.py"
@@ -111,7 +113,7 @@ def last_json(text: str) -> dict:
 
 def ground_truth(ns) -> tuple[str, core.Mesh]:
     if ns.shape:
-        return (f"{ns.shape} (core.shapes.reference_mesh, grid {ns.shape_resolution})",
+        return (f"{ns.shape} (core.data.shapes.reference_mesh, grid {ns.shape_resolution})",
                 shapes.reference_mesh(ns.shape, resolution=ns.shape_resolution))
     path = Path(ns.mesh) if ns.mesh else SHARED / "bunny_gt.ply"
     return path.name, meshio.read_any_mesh(path)
@@ -319,7 +321,8 @@ def main():
         "meshing, writing), solve s the method's own solve, peak GB its maximum resident set"
         + (f" (best wall of {ns.repeat})" if ns.repeat > 1 else "") + ". Chamfer (mean of the "
         "two one-sided mean distances, % of the ground truth's diagonal) and normal consistency "
-        f"from core.metrics.evaluate with {ns.score_samples:,} samples on each surface and exact "
+        "from core.eval.metrics.evaluate with "
+        f"{ns.score_samples:,} samples on each surface and exact "
         "point-to-triangle distances; near %diag is the mean distance to the truth of 200,000 "
         f"samples of the mesh within {100 * NEAR:g} % of the diagonal from it (the surface "
         "along the points), far area % the share of the mesh farther (surface invented across "

@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from common import ROOT, table, update_doc  # noqa: E402
 
-from blender_sdf_recon.core import collection, imnet  # noqa: E402
+from blender_sdf_recon.core.data import collection
+from blender_sdf_recon.core.spaces.imnet import model as imnet  # noqa: E402
 
 #: (name, settings overrides, progressive)
 _FAST = {"shapes_per_batch": 4, "points_per_shape": 1024, "width": 256, "encoder_lr": 1e-4}
@@ -61,7 +62,9 @@ def volume_points(data, seed: int = 0):
 
 def volume_metrics(encoder, decoder, data, points) -> tuple[float, float]:
     """(MSE, IoU) of the occupancy at uniform voxel centres of the 64^3 volumes."""
-    torch = imnet._torch()
+    from blender_sdf_recon.core.runtime import load_torch
+
+    torch = load_torch()
     se = n = inter = union = 0.0
     encoder.eval()
     decoder.eval()

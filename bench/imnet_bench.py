@@ -47,17 +47,14 @@ from skimage import measure
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, table, update_doc  # noqa: E402
 
-from blender_sdf_recon.core import (  # noqa: E402
-    autodecoder,
-    collection,
-    imnet,
-    metrics,
-    setmetrics,
-    spaces,
-)
+from blender_sdf_recon.core import spaces
+from blender_sdf_recon.core.data import collection
 from blender_sdf_recon.core.errors import NoSurfaceError  # noqa: E402
-from blender_sdf_recon.core.mesh import Mesh, sample_surface  # noqa: E402
-from blender_sdf_recon.core.spacefile import learned_settings  # noqa: E402
+from blender_sdf_recon.core.eval import metrics, setmetrics
+from blender_sdf_recon.core.io.spacefile import learned_settings  # noqa: E402
+from blender_sdf_recon.core.meshing.mesh import Mesh, sample_surface  # noqa: E402
+from blender_sdf_recon.core.spaces.deepsdf import model as autodecoder
+from blender_sdf_recon.core.spaces.imnet import model as imnet
 
 FAMILIES = ("chair", "sofa")
 GEN_SEEDS = (0, 1, 2)
@@ -213,7 +210,7 @@ def main() -> None:
 
         # the prior's fit residual for unseen shapes of the family and for other shapes
         if "residuals" not in fam:
-            from blender_sdf_recon.core import shapes
+            from blender_sdf_recon.core.data import shapes
             from blender_sdf_recon.core.methods.prior import fit_frame
 
             res = {"test": []}

@@ -35,7 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, table  # noqa: E402
 from imnet_bench import score_codes  # noqa: E402
 
-from blender_sdf_recon.core import collection, imnet, spaces  # noqa: E402
+from blender_sdf_recon.core import spaces  # noqa: E402
+from blender_sdf_recon.core.data import collection
+from blender_sdf_recon.core.spaces.imnet import model as imnet
 
 
 def set_scores(model, space, codes, reference, resolution: int) -> dict:

@@ -156,7 +156,7 @@ def sizing(path: Path, count: int) -> list[list]:
 
 def rss(package_dir: Path, path: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", WORKER, str(package_dir),
-                           "blender_sdf_recon.core.pointio", str(path)],
+                           "blender_sdf_recon.core.io.pointio", str(path)],
                           capture_output=True, text=True, check=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 

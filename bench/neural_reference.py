@@ -19,9 +19,10 @@ import time
 from common import ROOT, SHARED, table, update_doc
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import extract, metrics
-from blender_sdf_recon.core import grid as gridmod
 from blender_sdf_recon.core import settings as S
+from blender_sdf_recon.core.eval import metrics
+from blender_sdf_recon.core.meshing import extract
+from blender_sdf_recon.core.meshing import grid as gridmod
 
 CLOUDS = ["bunny-500", "bunny-1000", "sphere"]
 

@@ -23,9 +23,9 @@ import numpy as np
 from common import SHARED, open3d_available, open3d_poisson, table, update_doc
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import metrics as M
-from blender_sdf_recon.core import normals as N
-from blender_sdf_recon.core.tangent import mean_spacing
+from blender_sdf_recon.core.cloud import normals as N
+from blender_sdf_recon.core.eval import metrics as M
+from blender_sdf_recon.core.fields.tangent import mean_spacing
 
 
 def chamfer_of(mesh, gt) -> float:

@@ -77,14 +77,15 @@ def transition_scale():
 
 #: the modules whose code decides each method's result (a cached result is stale when one
 #: of them changed)
-SOURCES = {"occupancy": ["core/methods/occupancy.py", "core/neural.py", "core/imnet.py"],
-           "neural": ["core/methods/neural.py", "core/neural.py"],
-           "poisson": ["core/methods/poisson.py", "core/poisson.py"]}
+SOURCES = {"occupancy": ["core/methods/occupancy.py", "core/fields/neural.py",
+                         "core/spaces/imnet/model.py"],
+           "neural": ["core/methods/neural.py", "core/fields/neural.py"],
+           "poisson": ["core/methods/poisson.py", "core/fields/poisson.py"]}
 
 
 def source_hash(method: str) -> str:
     digest = hashlib.sha256()
-    for name in SOURCES.get(method, []) + ["core/extract.py", "core/reconstruct.py"]:
+    for name in SOURCES.get(method, []) + ["core/meshing/extract.py", "core/reconstruct.py"]:
         digest.update((ROOT / "blender_sdf_recon" / name).read_bytes())
     return digest.hexdigest()[:16]
 

@@ -23,8 +23,9 @@ def main():
     args = parser.parse_args()
 
     from blender_sdf_recon import core
-    from blender_sdf_recon.core import metrics, shapes
-    from blender_sdf_recon.core import normals as N
+    from blender_sdf_recon.core.cloud import normals as N
+    from blender_sdf_recon.core.data import shapes
+    from blender_sdf_recon.core.eval import metrics
 
     gt = core.read_mesh(SHARED / "bunny_gt.ply")
     cases = []

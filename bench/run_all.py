@@ -43,7 +43,7 @@ from common import (
 from neural_reference import reference_surface, score
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import shapes
+from blender_sdf_recon.core.data import shapes
 
 CLOUDS = ["bunny-500", "bunny-1000", "sphere"]
 GENERATED = ["torus", "rounded_box", "thin_figure"]
@@ -300,7 +300,7 @@ def main():
     if "generalisation" in want and not args.skip_generalisation:
         sections["generalisation"] = (
             "### Clouds the fast preset was not developed on\n\nGenerated with "
-            "`blender_sdf_recon.core.shapes` (seed 31), scored against a 256³ mesh of the "
+            "`blender_sdf_recon.core.data.shapes` (seed 31), scored against a 256³ mesh of the "
             "exact SDF.\n\n" + section_generalisation(out_dir, args.epochs))
     if "speed" in want:
         sections["speed"] = "### Speed targets\n\n" + section_speed(results)

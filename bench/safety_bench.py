@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/safety_bench.py [--no-doc]
 
-1. Normals' consistency (core.normals.inconsistency: the share of same-sheet neighbour pairs
+1. Normals' consistency (core.cloud.normals.inconsistency: the share of same-sheet neighbour pairs
    whose normals point to opposite sides, 8 neighbours) of the shipped clouds (data/*.pts and
    ../shared/data/*.pts) with their own normals, with 10 % of the signs flipped, with random
    signs (unoriented PCA normals exported as they are), each before and after Repair Normals;
@@ -47,8 +47,8 @@ print(json.dumps({"bytes": hwm() - base}))
 
 def consistency_rows():
     from blender_sdf_recon import core
-    from blender_sdf_recon.core import normals as N
-    from blender_sdf_recon.core import shapes
+    from blender_sdf_recon.core.cloud import normals as N
+    from blender_sdf_recon.core.data import shapes
 
     clouds = []
     for path in sorted((ROOT / "data").glob("*.pts")) + sorted(SHARED.glob("*.pts")):
@@ -88,7 +88,7 @@ def memory_rows():
     cases = [("evaluate", 1_000_000, 0), ("evaluate", 2_000_000, 0), ("evaluate", 10_000, 4000),
              ("evaluate", 10_000, 8000), ("evaluate-set", 100_000, 8),
              ("evaluate-set", 200_000, 8), ("evaluate-set", 200_000, 16)]
-    from blender_sdf_recon.core import metrics, setmetrics
+    from blender_sdf_recon.core.eval import metrics, setmetrics
 
     for kind, a, b in cases:
         out = subprocess.run([sys.executable, "-c", MEMORY_CHILD, kind, str(a), str(b)],

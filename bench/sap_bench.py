@@ -3,9 +3,9 @@
     .venv/bin/python bench/sap_bench.py [--points 4000] [--resolution 128] [--shapes a,b]
                                         [--sap '{"sigma": 4.0}'] [--tag NAME] [--fresh] [--doc]
 
-The clouds come from the project's own shapes: the analytic ones of ``core/shapes.py``
+The clouds come from the project's own shapes: the analytic ones of ``core/data/shapes.py``
 (sphere, torus, rounded box, thin figure; points on the exact surface) and generated ones of
-``core/families.py`` (sofas, chairs, a table, an airplane; points drawn by area on the family's
+``core/data/families.py`` (sofas, chairs, a table, an airplane; points drawn by area on the family's
 mesh, which is the ground truth). Every cloud keeps its positions only, with Gaussian noise of
 0.5 % of its bounding-box diagonal (seeded). Both methods get the same cloud and grid:
 ``poisson`` with ``--estimate-normals`` (the project's whole estimate: PCA, orientation, Poisson
@@ -30,9 +30,9 @@ import numpy as np
 from common import ROOT, machine, table, update_doc
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import families, shapes
-from blender_sdf_recon.core import metrics as M
-from blender_sdf_recon.core.mesh import sample_surface
+from blender_sdf_recon.core.data import families, shapes
+from blender_sdf_recon.core.eval import metrics as M
+from blender_sdf_recon.core.meshing.mesh import sample_surface
 
 CACHE = ROOT / "out" / "bench" / "sap"
 ANALYTIC = ("sphere", "torus", "rounded_box", "thin_figure")

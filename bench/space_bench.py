@@ -31,8 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, table, update_doc  # noqa: E402
 
 from blender_sdf_recon import core  # noqa: E402
-from blender_sdf_recon.core import autodecoder, collection, metrics, spaces  # noqa: E402
-from blender_sdf_recon.core.mesh import sample_surface  # noqa: E402
+from blender_sdf_recon.core import spaces  # noqa: E402
+from blender_sdf_recon.core.data import collection
+from blender_sdf_recon.core.eval import metrics
+from blender_sdf_recon.core.meshing.mesh import sample_surface  # noqa: E402
+from blender_sdf_recon.core.spaces.deepsdf import model as autodecoder
 
 METHODS = ("prior", "neural", "poisson")
 INPUTS = ("clean", "partial", "sparse")
@@ -163,7 +166,7 @@ def main() -> None:
     # how far the fit residual says a cloud is from the space: unseen sofas above, other
     # shapes here (the Prior method's warning threshold sits between them)
     if "far_clouds" not in results:
-        from blender_sdf_recon.core import shapes
+        from blender_sdf_recon.core.data import shapes
         from blender_sdf_recon.core.methods.prior import fit_frame
 
         model, space = spaces.load(space_path)

@@ -17,9 +17,12 @@ from __future__ import annotations
 import numpy as np
 from common import ROOT, table
 
-from blender_sdf_recon.core import collection, compare, metrics, onet, spaces
-from blender_sdf_recon.core.extract import extract_surface
+from blender_sdf_recon.core import spaces
+from blender_sdf_recon.core.data import collection
+from blender_sdf_recon.core.eval import compare, metrics
+from blender_sdf_recon.core.meshing.extract import extract_surface
 from blender_sdf_recon.core.methods.sap import indicator_field
+from blender_sdf_recon.core.spaces.onet import model as onet
 
 SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
 MODELS = ROOT / "out" / "bench" / "compare" / "sofa" / "models"

@@ -17,9 +17,9 @@ not says so before anything runs. ``method=`` may be set too (default poisson). 
 rows, ``r128=resolution=128`` and ``defaults=``, compare the settings of today (a grid of 128)
 with whatever this checkout's defaults are.
 
-Shapes: core.shapes' analytic shapes (points projected onto the exact surface, normals the SDF's
-gradient) and ``bunny``, drawn on ../shared/data/bunny_gt.ply with its face normals. Scores:
-core.metrics.evaluate (``--score-samples`` samples on each surface, exact point-to-surface
+Shapes: core.data.shapes' analytic shapes (points projected onto the exact surface, normals the
+SDF's gradient) and ``bunny``, drawn on ../shared/data/bunny_gt.ply with its face normals. Scores:
+core.eval.metrics.evaluate (``--score-samples`` samples on each surface, exact point-to-surface
 distances, the same seed for every row) against the exact shape: the analytic unit sphere; for
 the other analytic shapes their marching-cubes mesh on a 256 grid with the vertices projected
 onto the zero set; the bunny's ground-truth mesh. Chamfer-L1 as % of the reference's diagonal,
@@ -43,8 +43,10 @@ import numpy as np
 from common import SHARED, machine, table, update_doc
 
 from blender_sdf_recon import core
-from blender_sdf_recon.core import meshio, metrics, shapes
 from blender_sdf_recon.core import settings as settings_mod
+from blender_sdf_recon.core.data import shapes
+from blender_sdf_recon.core.eval import metrics
+from blender_sdf_recon.core.io import meshio
 
 DEFAULT_ROWS = ["r128=resolution=128", "defaults="]
 BUNNY = "bunny"
@@ -258,7 +260,7 @@ def main():
     caption = (
         f"Poisson through core.reconstruct on {', '.join(ns.shapes)} at "
         f"{', '.join(f'{c:,}' for c in ns.points)} points (seed {ns.seed}); rows {rows_note}. "
-        f"Means over the {len(ns.shapes)} shapes; core.metrics.evaluate with "
+        f"Means over the {len(ns.shapes)} shapes; core.eval.metrics.evaluate with "
         f"{ns.score_samples:,} samples per surface against the exact shape (analytic sphere, "
         "zero-set-projected 256 meshes of the other analytic shapes, the bunny's ground-truth "
         f"mesh). Worse: Chamfer above the baseline's by more than {100 * ns.tolerance:g} %, NC "

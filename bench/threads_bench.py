@@ -6,7 +6,7 @@ busy processes (as inside Blender, whose window, viewport and other programs sha
 Every run is a fresh process (thread settings are per process): the fast preset reconstructing
 bunny-1000 at grid 128 end to end, and 150 training steps of the reference network (8 x 512).
 "busy" processes each spin one core in a Python loop. "auto" is what the add-on picks
-(``neural.training_threads``: one fewer than the cores, at least one). Writes docs/benchmarks.md.
+(``runtime.training_threads``: one fewer than the cores, at least one). Writes docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ BUSY = "while True: pass"
 
 def worker(preset: str, threads: int) -> dict:
     from blender_sdf_recon import core
-    from blender_sdf_recon.core import neural
+    from blender_sdf_recon.core import runtime
     from blender_sdf_recon.core import settings as S
 
     cloud = core.read_points(SHARED / "bunny-1000.pts")
@@ -38,7 +38,7 @@ def worker(preset: str, threads: int) -> dict:
     return {"total": time.perf_counter() - t0, "training": result.timings["training"],
             "steps": result.stats["training"].get("steps"),
             "threads": result.stats["training"]["threads"],
-            "auto": neural.training_threads(0)}
+            "auto": runtime.training_threads(0)}
 
 
 def run(preset: str, threads: int, busy: int) -> dict:

@@ -27,10 +27,10 @@ from importlib import import_module  # noqa: E402
 _pkg = import_module(__package__)
 core = import_module(__package__ + ".core")
 S = import_module(__package__ + ".core.settings")
-clean = import_module(__package__ + ".core.clean")
-pointio = import_module(__package__ + ".core.pointio")
+clean = import_module(__package__ + ".core.cloud.clean")
+pointio = import_module(__package__ + ".core.io.pointio")
 methods = import_module(__package__ + ".core.methods")
-safeio = import_module(__package__ + ".core.safeio")
+safeio = import_module(__package__ + ".core.io.safeio")
 
 
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
@@ -221,7 +221,7 @@ def parse_tau(text: str | None) -> tuple[float | None, float]:
 
 
 def cmd_evaluate(ns) -> int:
-    metrics = import_module(__package__ + ".core.metrics")
+    metrics = import_module(__package__ + ".core.eval.metrics")
     metrics.check_evaluate_memory(ns.samples, ns.emd_samples, ns.max_memory_gb)
     mesh = core.read_mesh(ns.mesh)
     if mesh.num_faces == 0:
@@ -297,7 +297,7 @@ def default_inputs() -> list[Path]:
 
 def demo_references(inputs: list[Path]):
     """Exact references for the project's generated clouds (data/generate.py), by name."""
-    shapes = import_module(__package__ + ".core.shapes")
+    shapes = import_module(__package__ + ".core.data.shapes")
     refs, labels = [], []
     for path in inputs:
         stem = Path(path).stem
@@ -330,7 +330,7 @@ def cmd_demo(ns) -> int:
                                           samples=50_000, emd_samples=1000)
         print(f"{result.png}\n{result.markdown}")
         return 0
-    report = import_module(__package__ + ".core.report")
+    report = import_module(__package__ + ".core.eval.report")
     rows = []
     for path, ref, label in zip(inputs, refs, labels, strict=True):
         cloud = core.read_points(path)

@@ -29,7 +29,7 @@ from pathlib import Path
 _pkg = __package__
 core = import_module(_pkg + ".core")
 spec = import_module(_pkg + ".core.spec")
-safeio = import_module(_pkg + ".core.safeio")
+safeio = import_module(_pkg + ".core.io.safeio")
 
 
 def _echo(line: str) -> None:
@@ -45,7 +45,7 @@ def _progress(ns):
 
 
 def cmd_collection_generate(ns) -> int:
-    collection = import_module(_pkg + ".core.collection")
+    collection = import_module(_pkg + ".core.data.collection")
     t0 = time.perf_counter()
     coll = collection.generate(ns.family, ns.count, ns.seed, ns.out,
                                test_fraction=ns.test_fraction, progress=_progress(ns),
@@ -55,7 +55,7 @@ def cmd_collection_generate(ns) -> int:
 
 
 def cmd_collection_import(ns) -> int:
-    collection = import_module(_pkg + ".core.collection")
+    collection = import_module(_pkg + ".core.data.collection")
     t0 = time.perf_counter()
     coll = collection.import_folder(ns.source, ns.out, test_fraction=ns.test_fraction,
                                     seed=ns.seed, progress=_progress(ns),
@@ -113,8 +113,8 @@ def space_settings(ns):
 
 
 def cmd_space_train(ns) -> int:
-    collection = import_module(_pkg + ".core.collection")
-    pointio = import_module(_pkg + ".core.pointio")
+    collection = import_module(_pkg + ".core.data.collection")
+    pointio = import_module(_pkg + ".core.io.pointio")
     model, settings = space_settings(ns)
     missing = model.missing()
     if missing:
@@ -171,11 +171,11 @@ def _code_for(model, space, what: str, ns, progress):
 
 def cmd_space_interpolate(ns) -> int:
     spaces = import_module(_pkg + ".core.spaces")
-    autodecoder = import_module(_pkg + ".core.autodecoder")
+    autodecoder = import_module(_pkg + ".core.spaces.deepsdf.model")
     if not 8 <= ns.resolution <= 2048:
         raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
-    grid = import_module(_pkg + ".core.grid")
-    grid.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
+    budget = import_module(_pkg + ".core.meshing.budget")
+    budget.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
     if ns.steps < 2 or ns.steps > 1000:
         raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
                                  "included).")
@@ -231,8 +231,8 @@ def _results_folder(ns, command: str, pattern: str, summary: str, names, inputs)
 
 def cmd_space_train_gan(ns) -> int:
     spaces = import_module(_pkg + ".core.spaces")
-    imnet = import_module(_pkg + ".core.imnet")
-    pointio = import_module(_pkg + ".core.pointio")
+    imnet = import_module(_pkg + ".core.spaces.imnet.model")
+    pointio = import_module(_pkg + ".core.io.pointio")
     given = {k[len("gan."):]: v for k, v in vars(ns).items()
              if k.startswith("gan.") and v is not None}
     settings = imnet.gan_preset(ns.preset, **given)
@@ -260,7 +260,7 @@ def cmd_space_train_gan(ns) -> int:
 
 def cmd_space_generate(ns) -> int:
     spaces = import_module(_pkg + ".core.spaces")
-    grid = import_module(_pkg + ".core.grid")
+    budget = import_module(_pkg + ".core.meshing.budget")
     if not 8 <= ns.resolution <= 2048:
         raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
     if not 1 <= ns.count <= 10000:
@@ -268,7 +268,7 @@ def cmd_space_generate(ns) -> int:
     if not 0 <= ns.seed < 2**32:
         raise core.SDFReconError(f"--seed is {ns.seed}; give a whole number from 0 to "
                                  f"{2**32 - 1:,}.")
-    grid.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
+    budget.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
     names = [f"shape_{i:03d}.ply" for i in range(ns.count)] + ["generation.json"]
     folder = _results_folder(ns, "space generate", r"^shape_\d{3,}\.ply$", "generation.json",
                              names, [("the space file", ns.space)])
@@ -346,7 +346,7 @@ def cmd_space_info(ns) -> int:
 
 
 def cmd_evaluate_set(ns) -> int:
-    setmetrics = import_module(_pkg + ".core.setmetrics")
+    setmetrics = import_module(_pkg + ".core.eval.setmetrics")
     for flag, value, least in (("--samples", ns.samples, 1), ("--seed", ns.seed, 0)):
         if value < least:
             raise core.SDFReconError(f"{flag} is {value}; give a whole number of at least "
@@ -376,8 +376,8 @@ def _given_spaces(items) -> dict:
 
 
 def cmd_compare_spaces(ns) -> int:
-    collection = import_module(_pkg + ".core.collection")
-    compare = import_module(_pkg + ".core.compare")
+    collection = import_module(_pkg + ".core.data.collection")
+    compare = import_module(_pkg + ".core.eval.compare")
     spaces = import_module(_pkg + ".core.spaces")
     for model_id in ns.models:
         spaces.get(model_id)
@@ -435,7 +435,7 @@ def cmd_compare_spaces(ns) -> int:
 
 def add_parsers(sub) -> None:
     spaces = import_module(_pkg + ".core.spaces")
-    families = import_module(_pkg + ".core.families")
+    families = import_module(_pkg + ".core.data.families")
     col = sub.add_parser("collection", help="make a shape collection (for shape spaces)",
                          description="A collection: closed meshes normalised to the unit "
                                      "sphere with a fixed train/test split and a manifest, "
@@ -504,7 +504,7 @@ def add_parsers(sub) -> None:
     it.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
     it.set_defaults(func=cmd_space_interpolate)
 
-    imnet = import_module(_pkg + ".core.imnet")
+    imnet = import_module(_pkg + ".core.spaces.imnet.model")
     S = import_module(_pkg + ".core.settings")
     tg = ssub.add_parser("train-gan", help="train IM-GAN (a latent WGAN-GP) on an IM-NET "
                          "space's features", description="Writes a copy of the IM-NET space "

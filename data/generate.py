@@ -2,9 +2,9 @@
 
     .venv/bin/python data/generate.py
 
-Shapes with exact signed distance functions (blender_sdf_recon.core.shapes): a torus, a box with
-rounded edges, a stick figure with limbs thinner than the point spacing, and an open hemisphere.
-They are clouds none of the methods was tuned on.
+Shapes with exact signed distance functions (blender_sdf_recon.core.data.shapes): a torus, a
+box with rounded edges, a stick figure with limbs thinner than the point spacing, and an open
+hemisphere. They are clouds none of the methods was tuned on.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ sys.path.insert(0, str(HERE.parent))
 
 import numpy as np  # noqa: E402
 
-from blender_sdf_recon.core import shapes, write_points_text  # noqa: E402
+from blender_sdf_recon.core import write_points_text  # noqa: E402
+from blender_sdf_recon.core.data import shapes  # noqa: E402
 
 CLOUDS = {
     # name: (shape, points, seed)

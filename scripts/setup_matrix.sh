@@ -4,7 +4,7 @@
 # later run (or CI on a warm cache) reuses it. Each holds bpy, the numpy that Blender ships, the
 # scipy/scikit-image the extension zips bundle, pytest, and torch where it is listed.
 # Writes .venv/blender_matrix.txt (and prints) one line per version: "<bpy version> <python>";
-# tests/test_matrix.py reads it. Then the bare venvs of scripts/blender_bare.txt (below).
+# tests/blender/test_matrix.py reads it. Then the bare venvs of scripts/blender_bare.txt (below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CACHE="${XDG_CACHE_HOME:-$HOME/.cache}/blender_sdf_recon/matrix"
@@ -64,7 +64,7 @@ mv "$LIST.part" "$LIST"
 
 # Bare venvs, like a Blender as a user installs it: bpy and the numpy that Blender ships, and
 # nothing else (no scipy, no torch), so what the add-on needs must come from its zip
-# (tests/test_torch_bundle.py). Writes .venv/blender_bare.txt: "<bpy version> <python>".
+# (tests/blender/test_torch_bundle.py). Writes .venv/blender_bare.txt: "<bpy version> <python>".
 BARE=.venv/blender_bare.txt
 : > "$BARE.part"
 grep -v '^\s*#' scripts/blender_bare.txt | while read -r bpy_version py numpy_pin; do

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A real Blender with a window for tests/test_real_window.py: Debian 13's Blender 4.3 (Python
+# A real Blender with a window for tests/blender/test_real_window.py: Debian 13's Blender 4.3 (Python
 # 3.13, numpy 2.x) with Xvfb in a chroot, made by ../shared/tools/real-blender/setup.sh (about
 # 5 minutes the first time, seconds after; cached at ~/.cache/real-blender/trixie). Needs root
 # (debootstrap, mounts). Writes the chroot's path to .venv/real_blender.txt; where it cannot be

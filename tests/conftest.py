@@ -19,6 +19,11 @@ import pytest  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
+#: the tests mirror the package (tests/core/io/ ...); a test's helpers are imported by module
+#: name from any folder (``from test_ui_draw import draw``)
+for _folder in sorted({p.parent for p in Path(__file__).parent.rglob("test_*.py")}):
+    if str(_folder) not in sys.path:
+        sys.path.append(str(_folder))
 
 
 #: markers of the full tier: a plain ``pytest`` (the fast tier, for every commit) leaves these

@@ -173,7 +173,7 @@ def evaluation(obj, reference, label: str, samples=100_000, tau_rel=0.01,
 def normals(obj, mode: str, neighbors: int = 8) -> BackgroundTask:
     """Estimate (``mode='estimate'``) or repair (``'repair'``) a point object's normals; the
     ``normal`` attribute is written at finish."""
-    from ..core import normals as normals_mod
+    from ..core.cloud import normals as normals_mod
     from . import objects
 
     name, pts, given = pipeline.normals_task_inputs(obj)

@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from .. import core
-from ..core import metrics as M
+from ..core.eval import metrics as M
 from . import objects, pipeline
 
 ERROR_ATTRIBUTE = "error"

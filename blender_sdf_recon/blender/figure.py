@@ -14,9 +14,9 @@ import bpy
 import numpy as np
 
 from .. import core
-from ..core import metrics as M
-from ..core.mesh import spheres_at
-from ..core.report import METHOD_TITLES, FigureRow, run_methods, write_tables
+from ..core.eval import metrics as M
+from ..core.eval.report import METHOD_TITLES, FigureRow, run_methods, write_tables
+from ..core.meshing.mesh import spheres_at
 from ..core.settings import ReconstructionSettings
 from . import objects, pipeline, render
 
@@ -104,7 +104,7 @@ def _reference(spec):
 
 def _reference_mesh(ref):
     if isinstance(ref, M.Sphere):
-        from ..core.mesh import icosphere
+        from ..core.meshing.mesh import icosphere
 
         ball = icosphere(5)
         return core.Mesh(np.asarray(ref.center) + ref.radius * ball.vertices, ball.faces)
@@ -138,7 +138,7 @@ def render_rows_steps(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                       legend: dict | None = None, render_cell=render.render_blocking):
     """Build the Blender objects for ``rows``, render, clean up, write the tables (unless
     ``tables`` is False). ``caption_of(metrics, seconds, faces)`` writes a result's caption
-    (default :func:`caption`, which needs :func:`..core.metrics.evaluate`'s keys). Results
+    (default :func:`caption`, which needs :func:`..core.eval.metrics.evaluate`'s keys). Results
     with colours in ``row.colors`` are drawn with them, and ``legend`` (:func:`error_legend`)
     is drawn under the grid."""
     caption_of = caption_of or caption
@@ -205,12 +205,12 @@ def render_rows_steps(rows: list[FigureRow], methods, out, engine="WORKBENCH",
 
 def compare_figures(report, collection, points: int, engine="WORKBENCH", cell_size=300,
                     shapes: int | None = None) -> list[Path]:
-    """One figure per noise level of a :func:`..core.compare.run` report (REPORT/figure-σ.png):
+    """One figure per noise level of a :func:`..core.eval.compare.run` report (REPORT/figure-σ.png):
     the first test shapes (those whose meshes the run kept), the input cloud, every row's
     mesh, the ground truth (Figure 3 of the Shape As Points document)."""
-    from ..core import compare
-    from ..core.collection import input_cloud
-    from ..core.pointio import read_mesh
+    from ..core.data.collection import input_cloud
+    from ..core.eval import compare
+    from ..core.io.pointio import read_mesh
 
     pngs = []
     test = list(collection.test)[: min(shapes or compare.FIGURE_SHAPES, compare.FIGURE_SHAPES)]
@@ -228,7 +228,7 @@ def compare_figures(report, collection, points: int, engine="WORKBENCH", cell_si
                 path = compare.mesh_path(report.out, r, name)
                 mesh = read_mesh(path) if path.is_file() and not value.get("failed") else None
                 if mesh is None:
-                    from ..core.mesh import Mesh
+                    from ..core.meshing.mesh import Mesh
 
                     mesh = Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
                 row.results.append((label, mesh, value.get("seconds"), value))

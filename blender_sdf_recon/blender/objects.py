@@ -12,7 +12,7 @@ import json
 import bpy
 import numpy as np
 
-from ..core.mesh import Mesh
+from ..core.meshing.mesh import Mesh
 from . import display
 
 NORMAL_ATTRIBUTE = "normal"

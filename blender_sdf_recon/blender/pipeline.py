@@ -43,7 +43,7 @@ def make_points_object(path, cloud, collection=None, estimate_now: bool = True,
     normals = cloud.normals
     missing = normals is None
     if missing and estimate_now:
-        from ..core import normals as normals_mod
+        from ..core.cloud import normals as normals_mod
 
         normals, _ = normals_mod.estimate_oriented(cloud.points, neighbors)
     obj = objects.create_points_object(Path(path).stem, cloud.points, normals,

@@ -61,7 +61,7 @@ def collection_from_objects(objs, out: str, test_fraction: float = 0.2,
     """A shape collection in folder ``out`` from mesh objects (world space, modifiers applied):
     each normalised to the unit sphere and split, as ``collection import`` does."""
     from .. import core
-    from ..core import collection
+    from ..core.data import collection
 
     meshes = []
     for obj in objs:
@@ -106,7 +106,8 @@ def training(collection_dir: str, out: str, model_id: str = "deepsdf", preset: s
              epochs: int = 0) -> BackgroundTask:
     """Train a shape space on a collection's training split; written to ``out``, which then
     becomes the panel's space (and the Prior method's)."""
-    from ..core import collection, spaces
+    from ..core import spaces
+    from ..core.data import collection
 
     model = spaces.get(model_id)
     missing = model.missing()
@@ -116,7 +117,7 @@ def training(collection_dir: str, out: str, model_id: str = "deepsdf", preset: s
     settings = model.preset(preset, **({"epochs": epochs} if epochs else {}))
     coll = collection.load(bpy.path.abspath(collection_dir))
     path = Path(bpy.path.abspath(out))
-    from ..core.pointio import check_output
+    from ..core.io.pointio import check_output
 
     check_output(path, (".safetensors", ".pt"))
 
@@ -140,7 +141,8 @@ def interpolation(space_file: str, source: str, target: str, steps: int = 8,
     """Meshes along the line between two training shapes' codes, made at finish as one object
     per step in a new collection, each visible (viewport and render) on its own frame only, so
     the animation plays back step by step."""
-    from ..core import autodecoder, spaces
+    from ..core import spaces
+    from ..core.spaces.deepsdf import model as autodecoder
 
     if steps < 2:
         raise SDFReconError("an interpolation needs at least 2 steps (the endpoints).")

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import bpy
 
-from ..core import torchsetup as T
 from ..core.errors import SDFReconError
+from ..core.runtime import install as T
 from .background import BackgroundTask
 
 #: the add-on package: "blender_sdf_recon", or "bl_ext.<repo>.blender_sdf_recon"
@@ -62,7 +62,7 @@ def pip_command() -> list[str]:
 
 def start() -> None:
     """At register: tidy the folder and put it on sys.path (nothing is imported), and keep a
-    CUDA build's triton from loading into Blender (:func:`core.torchsetup.hide_triton`)."""
+    CUDA build's triton from loading into Blender (:func:`core.runtime.install.hide_triton`)."""
     T.hide_triton()
     f = folder()
     try:

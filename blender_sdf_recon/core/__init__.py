@@ -19,9 +19,7 @@ from .errors import (
     ResourceError,
     SDFReconError,
 )
-from .grid import Grid, make_grid
-from .mesh import Mesh, MeshDistance, sample_surface
-from .pointio import (
+from .io.pointio import (
     PointCloud,
     read_mesh,
     read_points,
@@ -31,6 +29,8 @@ from .pointio import (
     write_points_ply,
     write_points_text,
 )
+from .meshing.grid import Grid, make_grid
+from .meshing.mesh import Mesh, MeshDistance, sample_surface
 from .progress import Progress
 from .reconstruct import ReconstructionResult, reconstruct, remesh
 from .settings import (

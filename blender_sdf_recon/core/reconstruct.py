@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import clean, extract, methods
-from . import grid as gridmod
+from . import methods
+from .cloud import clean
 from .errors import NoSurfaceError, SDFReconError
-from .mesh import Mesh
-from .pointio import validate_cloud
+from .io.pointio import validate_cloud
+from .meshing import budget, extract
+from .meshing import grid as gridmod
+from .meshing.mesh import Mesh
 from .progress import Progress, ensure
 from .settings import ReconstructionSettings, validate
 
@@ -88,7 +90,7 @@ NORMALS_CHECK_POINTS = 100_000
 def normals_consistency(points: np.ndarray, normals: np.ndarray, k: int = 8) -> float:
     """The share of same-sheet neighbour pairs whose normals disagree
     (:func:`.normals.inconsistency`), on a seeded subset of a large cloud."""
-    from . import normals as normals_mod
+    from .cloud import normals as normals_mod
 
     if len(points) > NORMALS_CHECK_POINTS:
         keep = np.random.default_rng(0).choice(len(points), NORMALS_CHECK_POINTS, replace=False)
@@ -104,7 +106,7 @@ def checked_normals(points: np.ndarray, normals: np.ndarray, mode: str, k: int =
     than :data:`NORMALS_REPAIR_ABOVE` are repaired, and normals a repair leaves more
     inconsistent than :data:`NORMALS_ESTIMATE_ABOVE` are estimated from the positions instead;
     ``report["warning"]`` then says what was done (the CLI prints it, Blender reports it)."""
-    from . import normals as normals_mod
+    from .cloud import normals as normals_mod
 
     progress = ensure(progress)
     measured = normals_consistency(points, normals, k)
@@ -141,7 +143,7 @@ def _provisional_grid(points: np.ndarray, settings):
     if not float(np.max(hi - lo)) > 0:
         lo, hi = sample.min(axis=0), sample.max(axis=0) + 1.0
     box = np.stack([lo, hi])
-    settings = gridmod.resolved(settings, box, len(points))
+    settings = budget.resolved(settings, box, len(points))
     return gridmod.make_grid(box, settings.resolution, settings.padding), settings
 
 
@@ -176,7 +178,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     need_normals = settings.normals == "given" and method.needs_normals
     cloud = validate_cloud(points, normals, require_normals=need_normals)
     # the whole job's memory is estimated before any of it runs (and again on the real grid)
-    gridmod.check_job(len(cloud.points), *_provisional_grid(cloud.points, settings))
+    budget.check_job(len(cloud.points), *_provisional_grid(cloud.points, settings))
     progress.update("cleaning", 0.0)
     cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
     stats["cleaning"] = cleaned.report
@@ -196,7 +198,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         normals, stats["normals"] = checked_normals(points, normals, settings.normals,
                                                     settings.normal_neighbors, progress)
     elif settings.normals != "given":
-        from . import normals as normals_mod
+        from .cloud import normals as normals_mod
 
         progress.update("normals", 0.0)
         normals, report = normals_mod.prepare_normals(points, normals, settings.normals,
@@ -205,14 +207,14 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     timings["normals"] = time.perf_counter() - t0
 
     if not settings.resolution:  # automatic: from the cleaned cloud's measured spacing
-        settings.resolution = gridmod.auto_resolution(
+        settings.resolution = budget.auto_resolution(
             points, len(points), settings, cleaned.report.get("typical_spacing"))
         stats["resolution_auto"] = settings.resolution
     grid = (method.grid(points, settings, origin) if method.grid is not None
             else gridmod.make_grid(points, settings.resolution, settings.padding))
     stats["grid_shape"] = list(grid.shape)
     stats["voxel_size"] = grid.spacing
-    stats["memory_estimate_bytes"] = gridmod.check_job(len(points), grid, settings, points)
+    stats["memory_estimate_bytes"] = budget.check_job(len(points), grid, settings, points)
 
     prepared = method.prepare(methods.Job(points=points, normals=normals, grid=grid,
                                           settings=settings, progress=progress, origin=origin,
@@ -252,7 +254,7 @@ def remesh(model, resolution: int = 256, padding: float | None = None, adaptive:
     training. ``model``: a path, or the ``decoder`` of a neural ReconstructionResult. The grid
     spans the training points' bounding box (stored with the decoder) plus ``padding``
     (default: the padding the decoder was first meshed with)."""
-    from . import neural
+    from .fields import neural
 
     progress = ensure(progress)
     progress.set_phases({"loading": 0.05, "evaluating grid": 0.85, "meshing": 0.1})
@@ -268,7 +270,7 @@ def remesh(model, resolution: int = 256, padding: float | None = None, adaptive:
     validate(settings)
     lo, hi = trained.bounds
     grid = gridmod.make_grid(np.stack([lo, hi]), settings.resolution, settings.padding)
-    gridmod.check_memory(grid, settings.adaptive, settings.max_memory_gb)
+    budget.check_memory(grid, settings.adaptive, settings.max_memory_gb)
     t0 = time.perf_counter()
     mesh, xstats = extract.extract_surface(trained.field(progress=progress), grid,
                                            adaptive=settings.adaptive, progress=progress)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, fields
 
 from . import methods as _methods
 from .errors import SDFReconError
+from .meshing.grid import DEFAULT_PADDING
 from .methods.neural import (  # noqa: F401  (re-exported: the public names of before)
     NEURAL_PRESETS,
     PRESETS,
@@ -32,6 +33,7 @@ from .spec import (  # noqa: F401
     SCHEDULES,
     add_argument,
     check_value,
+    iter_fields,
     option,
     spec,
 )
@@ -76,8 +78,9 @@ class _Common:
                            "0 (the command line's 'auto'): chosen from the point spacing, the "
                            "method and the memory limit (the panel shows the grid)", min=0,
                            max=2048, label="Resolution", cli_type="resolution")
-    padding: float = spec(0.1, "Empty margin added on every side, as a fraction of the longest "
-                          "side of the points' bounding box", min=0.0, max=2.0, label="Padding")
+    padding: float = spec(DEFAULT_PADDING, "Empty margin added on every side, as a fraction of "
+                          "the longest side of the points' bounding box", min=0.0, max=2.0,
+                          label="Padding")
     adaptive: bool = spec(True, "Coarse-to-fine extraction: evaluate the field finely only near "
                           "the surface (same surface, far fewer evaluations)", label="Adaptive",
                           advanced=True)
@@ -97,6 +100,10 @@ class _Common:
                                 "(jobs that need more than 90 % of the free memory are "
                                 "refused too)",
                                 min=0.1, max=1024.0, label="Memory Limit (GB)", advanced=True)
+
+
+# the registry refuses a method whose options clash with these (methods.register)
+_methods.TAKEN_OPTIONS.update("--" + f.name.replace("_", "-") for f in fields(_Common))
 
 
 class ReconstructionSettings(_Common):
@@ -162,13 +169,6 @@ class ReconstructionSettings(_Common):
                 known = {g.name for g in fields(sub)}
                 kwargs[name] = sub(**{k: v for k, v in data[name].items() if k in known})
         return cls(**kwargs)
-
-
-def iter_fields(cls):
-    """(field, metadata) of the plain fields of a settings dataclass (for
-    ReconstructionSettings: the common ones; each method's are its group's)."""
-    for f in fields(cls):
-        yield f, f.metadata
 
 
 def validate(settings: ReconstructionSettings) -> ReconstructionSettings:

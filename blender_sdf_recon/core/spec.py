@@ -135,3 +135,12 @@ def _resolution(text: str) -> int:
 
 #: command-line parsers a field can name with ``spec(cli_type=...)``
 CLI_TYPES = {"resolution": _resolution}
+
+
+def iter_fields(cls):
+    """(field, metadata) of the plain fields of a settings dataclass (for
+    ReconstructionSettings: the common ones; each method's are its group's)."""
+    from dataclasses import fields
+
+    for f in fields(cls):
+        yield f, f.metadata

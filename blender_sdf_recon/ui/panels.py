@@ -13,7 +13,7 @@ from . import operators, preferences, properties
 from .drawing import draw_job, job_lines  # noqa: F401  (job_lines: tests read it here)
 
 #: what fits the default sidebar width at the default UI scale, read off screenshots of
-#: Debian's Blender 4.3 under Xvfb (tests/test_real_window.py): characters on a full-width
+#: Debian's Blender 4.3 under Xvfb (tests/blender/test_real_window.py): characters on a full-width
 #: line ("Grid 128 x 128 x 112, about 29.9 MB" fit with its icon), in the label column of a
 #: split row ("Resolution" fits), and on one of two buttons side by side with an icon
 #: ("Estimate Normals" was cut after 13)
@@ -52,9 +52,9 @@ def grid_estimate(obj, st) -> str:
     enough to compute on every redraw)."""
     import numpy as np
 
-    from ..core import grid as gridmod
     from ..core.errors import SDFReconError
-
+    from ..core.meshing import budget
+    from ..core.meshing import grid as gridmod
     if obj is None or obj.type != "MESH" or not len(obj.data.vertices):
         return ""
     corners = np.array([tuple(c) for c in obj.bound_box], dtype=np.float64)
@@ -62,7 +62,7 @@ def grid_estimate(obj, st) -> str:
     method = methods.REGISTRY.get(st.method)
     n = len(obj.data.vertices)
     try:
-        settings = gridmod.resolved(settings, corners, n)
+        settings = budget.resolved(settings, corners, n)
         if method is not None and method.grid is not None:
             g = method.grid(corners, settings, np.zeros(3))
         else:
@@ -70,7 +70,7 @@ def grid_estimate(obj, st) -> str:
     except SDFReconError:
         return ""
     cells = "×".join(str(c) for c in g.cells)
-    stages = gridmod.estimate_job(n, g, settings)
+    stages = budget.estimate_job(n, g, settings)
     mem = gridmod.format_bytes(gridmod.job_total(stages))
     if not st.resolution:  # the automatic choice (short: the sidebar is narrow)
         return f"Auto grid {cells}, ~{mem}"

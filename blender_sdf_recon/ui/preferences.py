@@ -11,7 +11,7 @@ from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..blender import torchsetup
 from ..core import jobs
-from ..core import torchsetup as T
+from ..core.runtime import install as T
 from .drawing import draw_job, wrapped
 
 #: the add-on's module name: "blender_sdf_recon", or "bl_ext.<repo>.blender_sdf_recon" when

@@ -18,7 +18,7 @@ from bpy.props import (
 
 from ..core import methods
 from ..core import settings as S
-from ..core.metrics import ERROR_LEGEND_STOPS, error_legend
+from ..core.eval.metrics import ERROR_LEGEND_STOPS, error_legend
 
 _INT32 = 2**31 - 1
 _applying_preset = False

@@ -9,7 +9,7 @@ from bpy_extras.io_utils import ImportHelper
 
 from ..blender import torchsetup
 from ..core import jobs
-from ..core import torchsetup as T
+from ..core.runtime import install as T
 from . import preferences
 from .operators import _ModalJob
 

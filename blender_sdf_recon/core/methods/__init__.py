@@ -146,7 +146,7 @@ def register(method: Method, check_options: bool = True) -> Method:
     not an identifier or clashes with a common setting or the panel's own properties, and
     settings whose command-line options another method already has (give the field a
     ``cli=`` name). The built-in methods skip the option check while the package loads (the
-    settings module is not complete yet); tests/test_registry.py checks them."""
+    settings module is not complete yet); tests/core/methods/test_registry.py checks them."""
     if not method.id.isidentifier():
         raise ValueError(f"method id {method.id!r} must be a Python identifier")
     if method.id in RESERVED or method.id.startswith("_"):
@@ -158,14 +158,14 @@ def register(method: Method, check_options: bool = True) -> Method:
     return method
 
 
+#: the command-line options of the settings every method shares (settings.py adds them when it
+#: loads: it builds on this registry, so the registry cannot ask it) and of the CLI itself
+TAKEN_OPTIONS: set[str] = {"--out", "-o", "--blend", "--json", "--quiet", "-q",
+                           "--estimate-normals", "--repair-normals", "--help", "-h"}
+
+
 def _check_options(method: Method) -> None:
-    from dataclasses import fields as dc_fields
-
-    from ..settings import _Common
-
-    taken = {"--" + f.name.replace("_", "-") for f in dc_fields(_Common)}
-    taken |= {"--out", "-o", "--blend", "--json", "--quiet", "-q", "--estimate-normals",
-              "--repair-normals", "--help", "-h"}
+    taken = set(TAKEN_OPTIONS)
     for other in REGISTRY.values():
         if other.id != method.id:
             taken |= set(_options(other))

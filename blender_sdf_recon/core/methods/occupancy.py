@@ -1,5 +1,5 @@
-"""Occupancy: IM-NET's occupancy decoder (``core/imnet.py``, without a latent code) fitted to
-this one cloud; needs torch.
+"""Occupancy: IM-NET's occupancy decoder (``core/spaces/imnet/model.py``, without a latent code)
+fitted to this one cloud; needs torch.
 
 Labels (:func:`labels`)
     The training points are the Neural method's (:class:`..neural.Samples`, in the cloud's
@@ -134,7 +134,7 @@ MAX_PARAMETERS = 64_000_000
 
 def decoder_parameters(oc: OccupancySettings) -> int:
     """How many numbers the decoder ``oc`` describes, counted before anything is built."""
-    from .. import imnet
+    from ..spaces.imnet import model as imnet
 
     return sum(i * o + o for i, o in imnet.decoder_widths(0, oc.width, oc.num_layers, oc.skip,
                                                           oc.min_width))
@@ -179,7 +179,7 @@ def labels(points: np.ndarray, normals: np.ndarray, oc: OccupancySettings, seed:
     are drawn: a decoder of leaky ReLUs extrapolates linearly into any corner left without
     labels, and on bunny-1000 that left closed specks on the faces of the grid's box (it is
     rounded up to whole blocks, so it is larger than the padded bounding box)."""
-    from ..neural import Samples
+    from ..fields.neural import Samples
 
     x, sdf = Samples(points, normals, _sampling(oc), seed, progress,
                      space_bounds=box).draw_train()
@@ -208,9 +208,9 @@ class Occupancy:
 
     def occupancy(self, q: np.ndarray, batch: int = 1 << 12, progress=None) -> np.ndarray:
         """(n,) float32 occupancy at local points ``q`` (1 inside, 0 outside)."""
-        from ..neural import _torch
+        from ..runtime import load_torch
 
-        torch = _torch()
+        torch = load_torch()
         x = ((np.asarray(q, dtype=np.float64) - self.center) / self.radius).astype(np.float32)
         out = np.empty(len(x), dtype=np.float32)
         self.decoder.eval()
@@ -251,18 +251,19 @@ def train(points: np.ndarray, normals: np.ndarray, settings, progress=None,
     """Fit an occupancy decoder to an oriented cloud (local coordinates). ``box``: (lo, hi) of
     the extraction grid (local coordinates; default: the padded bounding box). Seeded inside
     ``torch.random.fork_rng``: the same cloud and seed give the same decoder on a CPU."""
-    from ..neural import _torch
+    from ..runtime import load_torch
 
-    torch = _torch()
+    torch = load_torch()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(settings.seed)
         return _train(torch, points, normals, settings, progress, box)
 
 
 def _train(torch, points, normals, settings, progress, box) -> Occupancy:
-    from .. import imnet
-    from ..neural import MAX_SAMPLES, _lr_lambda, normalisation, resolve_device
+    from ..fields.neural import MAX_SAMPLES, _lr_lambda, normalisation
     from ..progress import ensure
+    from ..runtime import resolve_device
+    from ..spaces.imnet import model as imnet
 
     progress = ensure(progress)
     oc = settings.occupancy
@@ -350,9 +351,9 @@ def memory(n_points: int, grid_bytes: int, settings) -> dict:
 
 
 def prepare(job) -> Prepared:
-    from ..neural import _set_threads
+    from ..runtime import set_threads
 
-    threads = _set_threads(job.settings.occupancy.threads)
+    threads = set_threads(job.settings.occupancy.threads)
     model = train(job.points, job.normals, job.settings, job.progress, job.grid.bounds())
     history = model.history
     timings = history.pop("timings", {})

@@ -1,19 +1,21 @@
 """Spectral Poisson surface reconstruction, Shape As Points' solver (implementation:
-``core/poisson.py``)."""
+``core/fields/poisson.py``)."""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
 
+from ..fields.poisson import DEFAULT_SIGMA
 from ..spec import DEVICES, spec
 from . import Method, Prepared
 
 
 @dataclass
 class PoissonSettings:
-    sigma: float = spec(1.0, "Width of the Gaussian smoothing of the spectral solve, in voxels; "
-                        "larger is smoother (for noisy points), smaller keeps thin parts",
+    sigma: float = spec(DEFAULT_SIGMA, "Width of the Gaussian smoothing of the spectral solve, "
+                        "in voxels; larger is smoother (for noisy points), smaller keeps thin "
+                        "parts",
                         label="Smoothing (voxels)", min=0.0, max=50.0)
     trim: bool = spec(False, "Remove surface farther than the trim distance from every input "
                       "point (Poisson closes holes with invented surface)", label="Trim")
@@ -56,7 +58,7 @@ def use_sparse(grid, settings) -> bool:
     """Whether the sparse solver runs: chosen, or 'auto' on a grid above
     ``sparse_poisson.DENSE_CELLS`` cells a side (on the CPU; torch's dense solve is kept
     for CUDA)."""
-    from .. import sparse_poisson
+    from ..fields import sparse_poisson
 
     ps = settings.poisson
     if ps.solver == "sparse":
@@ -75,8 +77,8 @@ def grid_memory(grid, adaptive, settings=None, points=None) -> int:
     """Peak bytes of the solve and the extraction on ``grid``: the dense solve's
     :data:`DENSE_BYTES` a lattice point, or the sparse one's coarse grid and band (the blocks
     counted from ``points`` when given, else from a closed surface filling the box)."""
-    from .. import grid as gridmod
-    from .. import sparse_poisson
+    from ..fields import sparse_poisson
+    from ..meshing import grid as gridmod
 
     if settings is not None and use_sparse(grid, settings):
         return sparse_poisson.estimate_bytes(grid, points)
@@ -84,8 +86,8 @@ def grid_memory(grid, adaptive, settings=None, points=None) -> int:
 
 
 def memory(n_points: int, grid_bytes: int, settings) -> dict:
-    from .. import sparse_poisson
-    from ..grid import TREE_BYTES
+    from ..fields import sparse_poisson
+    from ..meshing.grid import TREE_BYTES
 
     per_point = TREE_BYTES
     if settings.poisson.solver != "dense":  # the sparse solve's own point arrays (an upper bound)
@@ -94,8 +96,8 @@ def memory(n_points: int, grid_bytes: int, settings) -> dict:
 
 
 def prepare(job) -> Prepared:
-    from .. import poisson, sparse_poisson
-    from ..mesh import taubin_smooth
+    from ..fields import poisson, sparse_poisson
+    from ..meshing.mesh import taubin_smooth
 
     t0 = time.perf_counter()
     job.progress.update("solving", 0.0)

@@ -59,7 +59,7 @@ def fit_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
     """(centre, scale) putting a complete cloud where a collection puts its shapes: the
     bounding box's centre at the origin, the farthest point at the collection's radius
     (``families.UNIT_RADIUS``, 0.97)."""
-    from ..families import UNIT_RADIUS
+    from ..data.families import UNIT_RADIUS
 
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre = 0.5 * (lo + hi)
@@ -89,7 +89,7 @@ def check(settings) -> None:
 
 def make_grid(points, settings, origin):
     """The grid covers the space's unit sphere (where the completed shape can be), padded."""
-    from ..grid import make_grid as make
+    from ..meshing.grid import make_grid as make
 
     centre, scale = frame(points, settings, origin)
     r = scale * (1.0 + settings.padding)

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import NoSurfaceError
+from ..runtime import load_torch, resolve_device, set_threads
 from ..spec import DEVICES, spec
 from . import Method, Prepared
 
@@ -130,7 +131,7 @@ def stage_iterations(total: int, n_stages: int) -> list[int]:
 
 
 def initial_normals(points: np.ndarray, mode: str, k: int, progress) -> np.ndarray:
-    from .. import normals as N
+    from ..cloud import normals as N
 
     if mode == "centroid":
         d = points - points.mean(axis=0)
@@ -175,15 +176,15 @@ def optimise(points: np.ndarray, normals: np.ndarray | None, ss, resolution: int
     (capped by ``ss.max_resolution``) along the longest padded side."""
     from scipy.spatial import cKDTree
 
-    from .. import dpsr, neural
-    from ..grid import make_grid
-    from ..poisson import fft_shape, point_areas
+    from ..fields import dpsr
+    from ..fields.poisson import fft_shape, point_areas
+    from ..meshing.grid import make_grid
     from ..progress import ensure
 
-    torch = neural._torch()
+    torch = load_torch()
     progress = ensure(progress)
-    threads = neural._set_threads(ss.threads)
-    device = neural.resolve_device(ss.device)
+    threads = set_threads(ss.threads)
+    device = resolve_device(ss.device)
     dtype = torch.float32
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -317,7 +318,7 @@ def indicator_field(points: np.ndarray, vectors: np.ndarray, grid, sigma_world: 
     """(PoissonField on ``grid``, flipped) of oriented source points: the numpy solve, the iso
     at the points, the scale of the mean gradient there, negative inside (the border of the
     grid is outside; ``flipped`` says whether the sign had to be turned to make it so)."""
-    from ..poisson import PoissonField, fft_shape, sample_trilinear, solve_numpy, splat
+    from ..fields.poisson import PoissonField, fft_shape, sample_trilinear, solve_numpy, splat
 
     shape = fft_shape(grid, pad=4)
     v = splat(points, vectors, grid, shape)
@@ -350,7 +351,7 @@ TORCH_BYTES = 300 << 20
 
 
 def memory(n_points: int, grid_bytes: int, settings) -> dict:
-    from ..grid import NORMALS_BYTES, TREE_BYTES
+    from ..meshing.grid import NORMALS_BYTES, TREE_BYTES
 
     ss = settings.sap
     res = min(settings.resolution, ss.max_resolution)
@@ -361,8 +362,8 @@ def memory(n_points: int, grid_bytes: int, settings) -> dict:
               "grid": grid_bytes + TREE_BYTES * n_points}
     if settings.normals == "given":  # the initial normals are estimated here
         stages["initial normals"] = NORMALS_BYTES * n_points
-        if ss.init in ("poisson", "estimate"):  # as grid.estimate_job counts the estimate
-            from ..normals import HERMITE_MAX_POINTS, refine_resolution
+        if ss.init in ("poisson", "estimate"):  # as budget.estimate_job counts the estimate
+            from ..cloud.normals import HERMITE_MAX_POINTS, refine_resolution
 
             stages["initial normals"] += 96 * (refine_resolution(n_points) + 1) ** 3
             if ss.init == "estimate" and n_points <= HERMITE_MAX_POINTS:

@@ -1,5 +1,5 @@
 """Tangent plane: the signed distance to the nearest point's tangent plane (Hoppe et al.),
-trusted within a cut-off of the points (implementation: ``core/tangent.py``)."""
+trusted within a cut-off of the points (implementation: ``core/fields/tangent.py``)."""
 
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ class TangentSettings:
 
 
 def prepare(job) -> Prepared:
-    from .. import extract
-    from ..tangent import TangentPlaneField, cutoff_distance
+    from ..fields.tangent import TangentPlaneField, cutoff_distance
+    from ..meshing import extract
 
     t0 = time.perf_counter()
     ts, grid = job.settings.tangent, job.grid

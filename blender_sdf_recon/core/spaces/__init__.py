@@ -98,7 +98,7 @@ def get(model_id: str) -> SpaceModel:
 
 def kind_of(path) -> str:
     """The model kind a space file declares (without building anything from it)."""
-    from .. import modelfile
+    from ..io import modelfile
 
     p = Path(path)
     meta, _ = modelfile.read(p, tensors=False)  # the weights are read once, by the model
@@ -112,7 +112,7 @@ def kind_of(path) -> str:
 
 def load(path, device: str = "cpu"):
     """Load any registered kind of space file; returns ``(model record, space)``."""
-    from ..safeio import check_regular
+    from ..io.safeio import check_regular
 
     p = Path(path)
     if not os.path.exists(p):
@@ -131,7 +131,7 @@ def unit_grid(resolution: int, padding: float = 0.05):
     """The extraction grid over the unit sphere's cube, ``padding`` beyond it on every side."""
     import numpy as np
 
-    from ..grid import make_grid
+    from ..meshing.grid import make_grid
 
     r = 1.0 + padding
     return make_grid(np.array([[-r, -r, -r], [r, r, r]]), resolution, 0.0)
@@ -146,7 +146,7 @@ def mesh_of(model: SpaceModel, space, code, resolution: int = 128, progress=None
             min_piece: float = MIN_PIECE):
     """The surface of latent ``code`` in the space's unit-sphere frame (adaptive extraction),
     without pieces smaller than ``min_piece`` of its area (0: every piece)."""
-    from ..extract import extract_surface
+    from ..meshing.extract import extract_surface
 
     # a space may say how its field is best extracted (an occupancy field has no distance
     # to skip empty blocks by; see imnet.Space.extraction)

@@ -1,0 +1,1 @@
+"""Shape collections (generated families, imported folders) and the reference shapes."""
