@@ -174,6 +174,8 @@ def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
             if proc.returncode != 0 or not torch_wheels:
                 reason = (f"the registry has no PyTorch {version} wheel for Python {python} on "
                           f"{platform}")
+                if platform == "macos-x64":
+                    reason += " (PyTorch has published no Intel-Mac builds since 2.2)"
                 missing[python] = reason
                 rejected.write_text(reason + "\n")
                 continue

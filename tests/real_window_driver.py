@@ -332,6 +332,17 @@ def steps():
     bpy.data.objects[name].hide_set(True)  # the person hides the points to see the colours
     yield 1.0
     screenshot("8_evaluated")
+    # the key to the colours is at the foot of the Result panel: scroll the sidebar down to it
+    window, area, _ = view3d()
+    ui = next(r for r in area.regions if r.type == "UI")
+    with bpy.context.temp_override(window=window, area=area, region=ui):
+        for _ in range(12):
+            bpy.ops.view2d.scroll_down()
+    yield 1.0
+    screenshot("8_legend")
+    with bpy.context.temp_override(window=window, area=area, region=ui):
+        for _ in range(12):
+            bpy.ops.view2d.scroll_up()
     bpy.data.objects[name].hide_set(False)
     yield 0.2
 

@@ -181,7 +181,7 @@ def test_a_person_in_a_real_blender_window(tmp_path_factory):
     assert table_rows and "–" not in table_rows[0].split("|")[5], table_rows
     for name in ("1_no_torch_panel", "2_preferences_no_torch", "3_installing_torch",
                  "4_preferences_torch_installed", "5_imported_panel", "2_progress",
-                 "6_cancelled", "7_result", "8_evaluated", "9_after_comparison",
+                 "6_cancelled", "7_result", "8_evaluated", "8_legend", "9_after_comparison",
                  "10_second_result", "11_removed", "12_cpu_index_unreachable",
                  "13_installed_from_index", "comparison"):
         assert (out / f"{name}.png").stat().st_size > 20_000, name
