@@ -1,5 +1,6 @@
 """PyTorch in this Blender: is it there, from where, which devices, and the background jobs of
-Preferences' *Install PyTorch*, *Install from File…* and *Remove* (core: ``core/torchsetup``).
+Preferences' *Install PyTorch*, *Install from File…* and *Remove* (core:
+``core/runtime/install.py``).
 
 The add-on's own torch lives in its extension user folder
 (``bpy.utils.extension_path_user(<package>, path="python")``), which Blender keeps across add-on
