@@ -24,13 +24,13 @@ if __package__ in (None, ""):
 
 from importlib import import_module  # noqa: E402
 
+# the package first: as a script, relative imports need it imported under __package__
 _pkg = import_module(__package__)
-core = import_module(__package__ + ".core")
-S = import_module(__package__ + ".core.settings")
-clean = import_module(__package__ + ".core.cloud.clean")
-pointio = import_module(__package__ + ".core.io.pointio")
-methods = import_module(__package__ + ".core.methods")
-safeio = import_module(__package__ + ".core.io.safeio")
+from . import core  # noqa: E402
+from .core import methods  # noqa: E402
+from .core import settings as S  # noqa: E402
+from .core.cloud import clean  # noqa: E402
+from .core.io import pointio, safeio  # noqa: E402
 
 
 def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
@@ -156,7 +156,9 @@ def cmd_reconstruct(ns) -> int:
         print(f"normals: estimated for {len(cloud):,} points")
     if ns.blend:
         # bpy only when asked for
-        import_module(__package__ + ".blender.pipeline").save_blend(
+        from .blender import pipeline
+
+        pipeline.save_blend(
             ns.blend, Path(ns.input).stem, cloud, result)
     total = time.perf_counter() - t0
     if ns.json:
@@ -221,7 +223,7 @@ def parse_tau(text: str | None) -> tuple[float | None, float]:
 
 
 def cmd_evaluate(ns) -> int:
-    metrics = import_module(__package__ + ".core.eval.metrics")
+    from .core.eval import metrics
     metrics.check_evaluate_memory(ns.samples, ns.emd_samples, ns.max_memory_gb)
     mesh = core.read_mesh(ns.mesh)
     if mesh.num_faces == 0:
@@ -277,7 +279,7 @@ def cmd_figure(ns) -> int:
         raise core.SDFReconError("figure --tau takes a percentage of the diagonal, e.g. 1%.")
     import bpy  # noqa: F401  (rendering needs Blender)
 
-    figure = import_module(__package__ + ".blender.figure")
+    from .blender import figure
     bpy.ops.wm.read_homefile(use_empty=True)
     result = figure.figure_from_files(inputs, ns.methods, refs, out=out,
                                       resolution=settings.resolution, settings=settings,
@@ -297,7 +299,7 @@ def default_inputs() -> list[Path]:
 
 def demo_references(inputs: list[Path]):
     """Exact references for the project's generated clouds (data/generate.py), by name."""
-    shapes = import_module(__package__ + ".core.data.shapes")
+    from .core.data import shapes
     refs, labels = [], []
     for path in inputs:
         stem = Path(path).stem
@@ -322,7 +324,7 @@ def cmd_demo(ns) -> int:
     if ns.figure:
         import bpy
 
-        figure = import_module(__package__ + ".blender.figure")
+        from .blender import figure
         bpy.ops.wm.read_homefile(use_empty=True)
         result = figure.figure_from_files(inputs, ns.methods, refs, out=out / "comparison.png",
                                           resolution=ns.resolution, cell_size=ns.cell_size,
@@ -330,7 +332,7 @@ def cmd_demo(ns) -> int:
                                           samples=50_000, emd_samples=1000)
         print(f"{result.png}\n{result.markdown}")
         return 0
-    report = import_module(__package__ + ".core.eval.report")
+    from .core.eval import report
     rows = []
     for path, ref, label in zip(inputs, refs, labels, strict=True):
         cloud = core.read_points(path)
@@ -448,7 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--cell-size", type=int, default=320, help="figure pixels per cell")
     demo.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
     demo.set_defaults(func=cmd_demo)
-    import_module(__package__ + ".spaces_cli").add_parsers(sub)
+    from . import spaces_cli
+
+    spaces_cli.add_parsers(sub)
     return parser
 
 

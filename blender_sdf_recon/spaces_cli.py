@@ -23,13 +23,12 @@ import json
 import os
 import sys
 import time
-from importlib import import_module
 from pathlib import Path
 
-_pkg = __package__
-core = import_module(_pkg + ".core")
-spec = import_module(_pkg + ".core.spec")
-safeio = import_module(_pkg + ".core.io.safeio")
+from . import core
+from .core import spec
+from .core.io import safeio
+from .core.progress import CheckOnly
 
 
 def _echo(line: str) -> None:
@@ -45,7 +44,7 @@ def _progress(ns):
 
 
 def cmd_collection_generate(ns) -> int:
-    collection = import_module(_pkg + ".core.data.collection")
+    from .core.data import collection
     t0 = time.perf_counter()
     coll = collection.generate(ns.family, ns.count, ns.seed, ns.out,
                                test_fraction=ns.test_fraction, progress=_progress(ns),
@@ -55,7 +54,7 @@ def cmd_collection_generate(ns) -> int:
 
 
 def cmd_collection_import(ns) -> int:
-    collection = import_module(_pkg + ".core.data.collection")
+    from .core.data import collection
     t0 = time.perf_counter()
     coll = collection.import_folder(ns.source, ns.out, test_fraction=ns.test_fraction,
                                     seed=ns.seed, progress=_progress(ns),
@@ -81,8 +80,8 @@ def _print_collection(ns, coll, seconds: float) -> int:
 def _model_options(parser: argparse.ArgumentParser) -> None:
     """One option per settings field of every registered space model (defaults None: only
     what is given overrides the preset)."""
-    spaces = import_module(_pkg + ".core.spaces")
-    S = import_module(_pkg + ".core.settings")
+    from .core import settings as S
+    from .core import spaces
     seen: set[str] = {"--out", "--model", "--json", "--quiet", "--epochs", "--seed",
                       "--device", "--preset", "--threads"}
     for model in spaces.REGISTRY.values():
@@ -97,7 +96,7 @@ def _model_options(parser: argparse.ArgumentParser) -> None:
 
 def space_settings(ns):
     """The chosen model's settings: its preset, then every option given."""
-    spaces = import_module(_pkg + ".core.spaces")
+    from .core import spaces
     model = spaces.get(ns.model)
     given = {k[len("model."):]: v for k, v in vars(ns).items()
              if k.startswith("model.") and v is not None}
@@ -113,8 +112,8 @@ def space_settings(ns):
 
 
 def cmd_space_train(ns) -> int:
-    collection = import_module(_pkg + ".core.data.collection")
-    pointio = import_module(_pkg + ".core.io.pointio")
+    from .core.data import collection
+    from .core.io import pointio
     model, settings = space_settings(ns)
     missing = model.missing()
     if missing:
@@ -158,7 +157,7 @@ def _code_for(model, space, what: str, ns, progress):
                                  f"{names}) nor a point-cloud file.")
     import numpy as np
 
-    prior = import_module(_pkg + ".core.methods.prior")
+    from .core.methods import prior
     cloud = core.read_points(path, require_normals=False)
     for line in cloud.warnings:
         print(f"warning: {line}", file=sys.stderr)
@@ -170,11 +169,11 @@ def _code_for(model, space, what: str, ns, progress):
 
 
 def cmd_space_interpolate(ns) -> int:
-    spaces = import_module(_pkg + ".core.spaces")
-    autodecoder = import_module(_pkg + ".core.spaces.deepsdf.model")
+    from .core import spaces
+    from .core.spaces.deepsdf import model as autodecoder
     if not 8 <= ns.resolution <= 2048:
         raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
-    budget = import_module(_pkg + ".core.meshing.budget")
+    from .core.meshing import budget
     budget.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
     if ns.steps < 2 or ns.steps > 1000:
         raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
@@ -195,7 +194,7 @@ def cmd_space_interpolate(ns) -> int:
     for i, code in enumerate(codes):
         progress.update("meshing", i / len(codes), detail=f"step {i + 1}/{len(codes)}")
         mesh = spaces.mesh_of(model, space, code, ns.resolution,
-                              progress=import_module(_pkg + ".core.progress").CheckOnly(progress),
+                              progress=CheckOnly(progress),
                               min_piece=ns.min_piece)
         path = folder.path(f"step_{i:03d}.ply")
         core.write_mesh(path, mesh)
@@ -230,9 +229,9 @@ def _results_folder(ns, command: str, pattern: str, summary: str, names, inputs)
 
 
 def cmd_space_train_gan(ns) -> int:
-    spaces = import_module(_pkg + ".core.spaces")
-    imnet = import_module(_pkg + ".core.spaces.imnet.model")
-    pointio = import_module(_pkg + ".core.io.pointio")
+    from .core import spaces
+    from .core.io import pointio
+    from .core.spaces.imnet import model as imnet
     given = {k[len("gan."):]: v for k, v in vars(ns).items()
              if k.startswith("gan.") and v is not None}
     settings = imnet.gan_preset(ns.preset, **given)
@@ -259,8 +258,8 @@ def cmd_space_train_gan(ns) -> int:
 
 
 def cmd_space_generate(ns) -> int:
-    spaces = import_module(_pkg + ".core.spaces")
-    budget = import_module(_pkg + ".core.meshing.budget")
+    from .core import spaces
+    from .core.meshing import budget
     if not 8 <= ns.resolution <= 2048:
         raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
     if not 1 <= ns.count <= 10000:
@@ -281,7 +280,7 @@ def cmd_space_generate(ns) -> int:
         raise core.SDFReconError(f"{ns.space} has no generator; {how}.")
     out = folder.root
     codes = space.generate(ns.count, ns.seed)
-    check = import_module(_pkg + ".core.progress").CheckOnly(progress)
+    check = CheckOnly(progress)
     rows = []
     for i, code in enumerate(codes):
         progress.update("meshing", i / len(codes), detail=f"shape {i + 1}/{len(codes)}")
@@ -320,8 +319,9 @@ def cmd_space_generate(ns) -> int:
 
 
 def cmd_space_info(ns) -> int:
-    spaces = import_module(_pkg + ".core.spaces")
     from dataclasses import asdict
+
+    from .core import spaces
 
     model, space = spaces.load(ns.space, "cpu")
     info = {"kind": model.id, "shapes": len(space.names), "names": list(space.names),
@@ -346,7 +346,7 @@ def cmd_space_info(ns) -> int:
 
 
 def cmd_evaluate_set(ns) -> int:
-    setmetrics = import_module(_pkg + ".core.eval.setmetrics")
+    from .core.eval import setmetrics
     for flag, value, least in (("--samples", ns.samples, 1), ("--seed", ns.seed, 0)):
         if value < least:
             raise core.SDFReconError(f"{flag} is {value}; give a whole number of at least "
@@ -376,9 +376,9 @@ def _given_spaces(items) -> dict:
 
 
 def cmd_compare_spaces(ns) -> int:
-    collection = import_module(_pkg + ".core.data.collection")
-    compare = import_module(_pkg + ".core.eval.compare")
-    spaces = import_module(_pkg + ".core.spaces")
+    from .core import spaces
+    from .core.data import collection
+    from .core.eval import compare
     for model_id in ns.models:
         spaces.get(model_id)
     given = _given_spaces(ns.space)
@@ -416,7 +416,7 @@ def cmd_compare_spaces(ns) -> int:
     if ns.figure:
         import bpy
 
-        figure = import_module(_pkg + ".blender.figure")
+        from .blender import figure
         bpy.ops.wm.read_homefile(use_empty=True)
         pngs = figure.compare_figures(report, coll, ns.points, shapes=ns.shapes)
     out = Path(ns.out)
@@ -434,8 +434,8 @@ def cmd_compare_spaces(ns) -> int:
 
 
 def add_parsers(sub) -> None:
-    spaces = import_module(_pkg + ".core.spaces")
-    families = import_module(_pkg + ".core.data.families")
+    from .core import spaces
+    from .core.data import families
     col = sub.add_parser("collection", help="make a shape collection (for shape spaces)",
                          description="A collection: closed meshes normalised to the unit "
                                      "sphere with a fixed train/test split and a manifest, "
@@ -504,8 +504,8 @@ def add_parsers(sub) -> None:
     it.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
     it.set_defaults(func=cmd_space_interpolate)
 
-    imnet = import_module(_pkg + ".core.spaces.imnet.model")
-    S = import_module(_pkg + ".core.settings")
+    from .core import settings as S
+    from .core.spaces.imnet import model as imnet
     tg = ssub.add_parser("train-gan", help="train IM-GAN (a latent WGAN-GP) on an IM-NET "
                          "space's features", description="Writes a copy of the IM-NET space "
                          "with the generator in it; 'space generate' draws new shapes from it.")
