@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -101,16 +102,46 @@ def test_core_never_imports_bpy():
     assert proc.stdout.split() == ["False", "False"], proc.stderr
 
 
-@pytest.mark.skipif(shutil.which("blender") is None, reason="no blender binary on PATH")
+def _blender_command(tmp_path):
+    """(command prefix, folder visible to it): ``blender`` on PATH, else the real Blender of the
+    real-window chroot (which sees the host's /tmp), else None."""
+    if shutil.which("blender"):
+        return ["blender"], tmp_path
+    listing = ROOT / ".venv" / "real_blender.txt"
+    root = Path(listing.read_text().strip()) if listing.exists() else None
+    if root is None or not (root / "usr" / "bin" / "blender").exists() or os.geteuid() != 0:
+        return None, None
+    work = Path(tempfile.mkdtemp(prefix="sdf_cli_blender_", dir="/tmp"))
+    shutil.copytree(ROOT / "blender_sdf_recon", work / "blender_sdf_recon",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    return ["chroot", str(root), "env", "HOME=/tmp", "blender"], work
+
+
+@pytest.mark.slow
 def test_real_blender_background(shared_data, tmp_path):
-    out = tmp_path / "b.ply"
-    cli = Path(ROOT, "blender_sdf_recon", "cli.py")
-    proc = subprocess.run(["blender", "--background", "--factory-startup", "--python-exit-code",
-                           "1", "--python", str(cli), "--", "reconstruct",
-                           str(shared_data("bunny-1000.pts")), "--out", str(out),
-                           "--resolution", "64"], capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
+    """The README's ``blender --background --python <addon>/cli.py -- reconstruct …``, in a real
+    Blender (Debian's 4.3 in the real-window chroot when no ``blender`` is on PATH)."""
+    blender, work = _blender_command(tmp_path)
+    if blender is None:
+        if os.environ.get("SDF_RECON_REQUIRE_MATRIX") == "1":
+            pytest.fail("no real Blender: run ./scripts/setup.sh --tests (as root)")
+        pytest.skip("no blender binary on PATH and no real-window chroot")
+    out = work / "b.ply"
+    pts = work / "bunny-1000.pts"
+    shutil.copy(shared_data("bunny-1000.pts"), pts)
+    cli = work / "blender_sdf_recon" / "cli.py" if work != tmp_path else \
+        Path(ROOT, "blender_sdf_recon", "cli.py")
+    proc = subprocess.run([*blender, "--background", "--factory-startup", "--python-exit-code",
+                           "1", "--python", str(cli), "--", "reconstruct", str(pts), "--out",
+                           str(out), "--resolution", "64"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert core.read_mesh(out).num_faces > 1000
+    # a bad input is the same one line and exit code as from python -m
+    proc = subprocess.run([*blender, "--background", "--factory-startup", "--python-exit-code",
+                           "1", "--python", str(cli), "--", "reconstruct", str(work / "none.pts"),
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0 and "error: " in proc.stderr + proc.stdout
 
 
 @pytest.mark.parametrize("given, expect", [(None, "0"), ("1", "1")])

@@ -454,7 +454,9 @@ def install_signal_handlers():
     previous = {}
     for name in ("SIGTERM", "SIGHUP", "SIGINT"):
         sig = getattr(signal, name, None)
-        if sig is not None:
+        # a handler set outside Python (Blender's own, under ``blender --python cli.py``) reads
+        # as None and could not be put back: that signal stays Blender's to handle
+        if sig is not None and signal.getsignal(sig) is not None:
             previous[sig] = signal.signal(sig, handler)
 
     def restore():
