@@ -30,6 +30,7 @@ from . import core  # noqa: E402
 from .core import methods  # noqa: E402
 from .core import settings as S  # noqa: E402
 from .core.cloud import clean  # noqa: E402
+from .core.eval.metrics import EVALUATION  # noqa: E402
 from .core.io import pointio, safeio  # noqa: E402
 
 
@@ -393,14 +394,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--gt", required=True, help="reference: a .ply/.obj mesh, 'sphere' (unit, at "
                     "the origin) or 'sphere:cx,cy,cz,r'")
     ev.add_argument("--tau", help="F-score threshold: a distance, or a percentage of the "
-                    "reference's diagonal like 0.5%% (default: 1%%)")
-    ev.add_argument("--samples", type=int, default=100_000, help="surface samples per mesh "
-                    "(default: 100000)")
-    ev.add_argument("--emd-samples", type=int, default=2000, help="points per mesh for the "
-                    "Earth Mover's distance (default: 2000; 0 skips it)")
+                    "reference's diagonal like 0.5%% (default: "
+                    f"{100 * EVALUATION.tau_rel:g}%%)")
+    ev.add_argument("--samples", type=int, default=EVALUATION.samples, help="surface samples "
+                    f"per mesh (default: {EVALUATION.samples})")
+    ev.add_argument("--emd-samples", type=int, default=EVALUATION.emd_samples, help="points per "
+                    f"mesh for the Earth Mover's distance (default: {EVALUATION.emd_samples}; 0 "
+                    "skips it)")
     ev.add_argument("--input", help="the input point cloud, to add the distances from the input "
                     "points to the reconstruction")
-    ev.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
+    ev.add_argument("--seed", type=int, default=EVALUATION.seed, help="sampling seed (default: "
+                    f"{EVALUATION.seed})")
     ev.add_argument("--max-memory-gb", type=float, default=S.ReconstructionSettings().max_memory_gb,
                     help="refuse sample counts whose estimated memory exceeds this (default: "
                     f"{S.ReconstructionSettings().max_memory_gb:g})")
@@ -423,10 +427,12 @@ def build_parser() -> argparse.ArgumentParser:
     fig.add_argument("--engine", default="workbench", choices=["workbench", "cycles"],
                      help="render engine (default: workbench)")
     fig.add_argument("--cell-size", type=int, default=400, help="pixels per cell (default: 400)")
-    fig.add_argument("--samples", type=int, default=100_000, help="metric samples per surface")
-    fig.add_argument("--emd-samples", type=int, default=2000, help="EMD points per surface")
+    fig.add_argument("--samples", type=int, default=EVALUATION.samples,
+                     help="metric samples per surface")
+    fig.add_argument("--emd-samples", type=int, default=EVALUATION.emd_samples,
+                     help="EMD points per surface")
     fig.add_argument("--tau", help="F-score threshold as a percentage of the diagonal "
-                     "(default: 1%%)")
+                     f"(default: {100 * EVALUATION.tau_rel:g}%%)")
     fig.add_argument("--up", default="auto", choices=["auto", "x", "y", "z"],
                      help="the data's up axis for the camera (auto: y for the bunny scans, else "
                           "z)")

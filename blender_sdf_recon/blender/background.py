@@ -16,6 +16,7 @@ import bpy
 from .. import core
 from ..core import jobs
 from ..core.errors import SDFReconError
+from ..core.eval.metrics import EVALUATION
 from . import pipeline
 
 RUNNING, FINISHED, CANCELLED, FAILED = "RUNNING", "FINISHED", "CANCELLED", "FAILED"
@@ -142,8 +143,9 @@ def reconstruction(obj, settings, hide_older: bool = True) -> BackgroundTask:
                           lambda result: pipeline.finish_job(inputs, result))
 
 
-def evaluation(obj, reference, label: str, samples=100_000, tau_rel=0.01,
-               emd_samples=2000, world: bool = True) -> BackgroundTask:
+def evaluation(obj, reference, label: str, samples=EVALUATION.samples,
+               tau_rel=EVALUATION.tau_rel, emd_samples=EVALUATION.emd_samples,
+               world: bool = True) -> BackgroundTask:
     """Score ``obj`` against ``reference``; metrics and error colours are written at finish."""
     from . import evaluate
 

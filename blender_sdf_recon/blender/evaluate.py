@@ -59,7 +59,8 @@ def evaluation_inputs(obj, reference, world: bool = True):
             "input_points": input_points}
 
 
-def run_evaluation(inputs, samples=100_000, tau_rel=0.01, emd_samples=2000, seed=0,
+def run_evaluation(inputs, samples=M.EVALUATION.samples, tau_rel=M.EVALUATION.tau_rel,
+                   emd_samples=M.EVALUATION.emd_samples, seed=M.EVALUATION.seed,
                    progress=None) -> dict:
     """The heavy part (any thread): metrics and per-vertex errors."""
     if progress is not None:

@@ -54,7 +54,8 @@ def guess_up(name: str) -> str:
 
 def figure_from_files(inputs, methods, references=None, out="figure.png", resolution=128,
                       settings: ReconstructionSettings | None = None, engine="WORKBENCH",
-                      cell_size=400, samples=100_000, emd_samples=2000, tau_rel=0.01,
+                      cell_size=400, samples=M.EVALUATION.samples,
+                      emd_samples=M.EVALUATION.emd_samples, tau_rel=M.EVALUATION.tau_rel,
                       up="auto", echo=print, mesh_dir=None, reference_labels=None
                       ) -> FigureOutput:
     """Reconstruct ``inputs`` (point files) with ``methods`` and render the comparison.

@@ -18,7 +18,12 @@ from bpy.props import (
 
 from ..core import methods
 from ..core import settings as S
-from ..core.eval.metrics import ERROR_LEGEND_STOPS, error_legend
+from ..core.eval.metrics import (
+    ERROR_LEGEND_STOPS,
+    EVALUATION,
+    EvaluationSettings,
+    error_legend,
+)
 
 _INT32 = 2**31 - 1
 _applying_preset = False
@@ -145,6 +150,14 @@ def _is_mesh(self, obj):
     return obj.type == "MESH"
 
 
+def _eval_property(name: str):
+    """An IntProperty for one field of the evaluation settings (its default, range, text)."""
+    f = EvaluationSettings.__dataclass_fields__[name]
+    meta = f.metadata
+    return IntProperty(name=meta.get("label", name), default=f.default, min=int(meta["min"]),
+                       max=int(meta["max"]), description=meta.get("help", ""))
+
+
 #: the panel's own state beside the settings
 _top = {}
 _top.update({
@@ -172,14 +185,11 @@ _top.update({
     "reference_file": StringProperty(name="File", subtype="FILE_PATH", **_PATH, default="",
                                      description="A .ply or .obj mesh to score against"),
     "tau_percent": FloatProperty(
-        name="F-score τ %", default=1.0, min=0.001, max=100.0,
+        name="F-score τ %", default=100 * EVALUATION.tau_rel, min=0.001, max=100.0,
         description="F-score distance threshold, in percent of the reference's bounding-box "
                     "diagonal"),
-    "metric_samples": IntProperty(name="Samples", default=100_000, min=1000, max=10_000_000,
-                                  description="Surface samples per mesh for the metrics"),
-    "emd_samples": IntProperty(name="EMD Samples", default=2000, min=0, max=10_000,
-                               description="Points per mesh for the Earth Mover's distance "
-                                           "(exact assignment); 0 skips it"),
+    "metric_samples": _eval_property("samples"),
+    "emd_samples": _eval_property("emd_samples"),
     "figure_path": StringProperty(name="Figure", subtype="FILE_PATH", **_PATH, default="",
                                   description="Where Render Comparison writes its PNG"),
     "figure_engine": EnumProperty(name="Engine", default="WORKBENCH",

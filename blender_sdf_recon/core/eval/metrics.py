@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import SDFReconError
 from ..meshing.mesh import Mesh, MeshDistance, sample_surface
+from ..spec import spec
 
 #: keys of :func:`evaluate`'s result, in the order tables show them
 METRIC_KEYS = ["chamfer_l1", "chamfer_l1_rel", "chamfer_l2", "chamfer_l2_rel",
@@ -137,6 +138,26 @@ def check_evaluate_memory(samples: int, emd_samples: int, limit_gb: float = 8.0,
     return need
 
 
+@dataclass
+class EvaluationSettings:
+    """How a result is scored: the one home of these defaults. The CLI's ``evaluate`` and
+    ``figure``, the panel's Evaluate & Compare, figures from files or from the scene and the
+    demo all read :data:`EVALUATION`."""
+
+    samples: int = spec(100_000, "Surface samples per mesh for the metrics", min=1000,
+                        max=10_000_000, label="Samples")
+    emd_samples: int = spec(2000, "Points per mesh for the Earth Mover's distance (an exact "
+                            "assignment, quadratic in them); 0 skips it", min=0, max=10_000,
+                            label="EMD Samples")
+    tau_rel: float = spec(0.01, "F-score distance threshold, as a fraction of the reference's "
+                          "bounding-box diagonal", min=1e-5, max=1.0, label="F-score τ")
+    seed: int = spec(0, "Sampling seed", min=0, label="Seed")
+
+
+#: the defaults every caller uses
+EVALUATION = EvaluationSettings()
+
+
 def earth_movers_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Mean distance of the optimal one-to-one matching between two equal-size point sets."""
     from scipy.optimize import linear_sum_assignment
@@ -147,8 +168,9 @@ def earth_movers_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(cost[rows, cols].mean())
 
 
-def evaluate(reconstruction, reference, samples: int = 100_000, tau: float | None = None,
-             tau_rel: float = 0.01, emd_samples: int = 2000, seed: int = 0,
+def evaluate(reconstruction, reference, samples: int = EVALUATION.samples,
+             tau: float | None = None, tau_rel: float = EVALUATION.tau_rel,
+             emd_samples: int = EVALUATION.emd_samples, seed: int = EVALUATION.seed,
              input_points: np.ndarray | None = None) -> dict:
     """All metrics of ``reconstruction`` against ``reference`` (each a Mesh or Sphere).
 

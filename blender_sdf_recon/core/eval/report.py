@@ -10,6 +10,7 @@ import numpy as np
 
 from ..io.safeio import atomic_write, write_text
 from ..settings import METHODS
+from .metrics import EVALUATION
 
 METHOD_TITLES = {m[0]: m[1] for m in METHODS}
 TABLE_KEYS = ["chamfer_l1", "chamfer_l1_rel", "chamfer_l2", "chamfer_l2_rel",
@@ -33,8 +34,9 @@ class FigureRow:
     colors: dict = field(default_factory=dict)
 
 
-def run_methods(row: FigureRow, methods, settings_for, samples: int = 100_000,
-                emd_samples: int = 2000, tau_rel: float = 0.01, mesh_dir=None,
+def run_methods(row: FigureRow, methods, settings_for, samples: int = EVALUATION.samples,
+                emd_samples: int = EVALUATION.emd_samples, tau_rel: float = EVALUATION.tau_rel,
+                mesh_dir=None,
                 echo=None) -> FigureRow:
     """Reconstruct ``row``'s cloud with each method (settings from ``settings_for(method)``),
     score every result against ``row.reference`` when there is one, and append (method, mesh,
