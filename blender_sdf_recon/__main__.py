@@ -10,9 +10,9 @@ def _keep_freed_memory() -> None:
     By default glibc hands a freed block above its mmap threshold back to the kernel, and
     trims the heap's free top above twice that threshold; the next allocation of the same
     size then faults its pages in again. The sparse Poisson solver allocates and frees a few
-    1-2 MB temporaries per block, thousands of blocks in two threads: on 1 M points that was
-    8-10 s of system time in a 28 s run. Measured with ``/usr/bin/time``: docs/benchmarks.md
-    (*Dense scans*). The cost is a peak about 0.1 GB higher.
+    1-2 MB temporaries per block, thousands of blocks in two threads: on a dense scan those
+    page faults were a large share of the run's system time. Keeping the memory costs a
+    slightly higher peak; both are measured in docs/benchmarks.md (*Dense scans*).
     """
     if not sys.platform.startswith("linux"):
         return
@@ -37,9 +37,9 @@ def _no_huge_page_advice() -> None:
 
     numpy marks every array of 4 MB or more with ``madvise(MADV_HUGEPAGE)``; where transparent
     huge pages are on "madvise" with "madvise" defrag (common Linux defaults), each such
-    allocation may stall in direct compaction. Measured on 1 M points (``/usr/bin/time``, two
-    fresh runs each, docs/benchmarks.md *Dense scans*): 31-32 s wall and 14 s system time with
-    the advice, 23-24 s and 5-6 s without; the cleaning and the mesh welding took 2-4x longer.
+    allocation may stall in direct compaction. On a dense scan the stalls made the whole run,
+    and its cleaning and mesh welding most of all, markedly slower (``/usr/bin/time`` with and
+    without the advice: docs/benchmarks.md, *Dense scans*, "What paid for it").
     numpy reads the variable when it is imported, which is below.
     """
     import os

@@ -39,8 +39,8 @@ class BackgroundTask:
         return self
 
     #: seconds between two redraws of the progress at most: every redraw of a Blender window
-    #: costs CPU the worker could use (a window drawn in software took 18.4 s for a training
-    #: that took 10.3 s without a window when the progress was redrawn ten times a second)
+    #: costs CPU the worker could use (a window drawn in software redrawn ten times a second
+    #: slowed a training markedly; docs/benchmarks.md, *Measurements quoted in the code*)
     REDRAW_INTERVAL = 0.25
 
     def changed(self) -> bool:

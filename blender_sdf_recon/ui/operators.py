@@ -36,7 +36,8 @@ def scene_settings(context):
 def _redraw(context, viewport: bool = False) -> None:
     """Redraw the sidebars and the status bar, where progress shows; the 3D viewports only
     when asked (a result appeared). A progress tick must not redraw the viewport: in a Blender
-    drawing in software (no GPU) one redraw of a 100k-face scene takes ~0.3 s of a core."""
+    drawing in software (no GPU) one redraw of a large scene costs a core a noticeable share
+    of a second (docs/benchmarks.md, *Measurements quoted in the code*)."""
     wm = context.window_manager
     for window in wm.windows:
         for area in window.screen.areas:

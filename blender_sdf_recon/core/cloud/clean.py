@@ -89,8 +89,9 @@ def _components(idx: np.ndarray, linked: np.ndarray, check=None) -> tuple[int, n
     if check is not None:
         check()
     indptr = np.arange(0, n * k + 1, k, dtype=np.int64 if n * k >= 2**31 else index)
-    # float64 weights: connected_components converts any other type to float64 first; with
-    # int8 it took 2.7-2.9 s on 1 M points, with float64 0.5 s (it cannot be cancelled)
+    # float64 weights: connected_components converts any other type to float64 first, a
+    # conversion that cost most of the call on a dense scan and cannot be cancelled
+    # (docs/benchmarks.md, *How soon a cancel is seen*)
     graph = csr_matrix((np.ones(n * k), cols, indptr), shape=(n, n))
     return connected_components(graph, directed=False)
 
@@ -118,7 +119,8 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
         count, labels = connected_components(graph, directed=False)
     else:
         count, labels = _components(idx, close)
-    if progress is not None:  # each step below is ~0.1-0.4 s on 1 M points
+    if progress is not None:  # each step below is long on a dense scan (docs/benchmarks.md,
+        # *Measurements quoted in the code*)
         progress.check()
     # number the groups by their first point, so the output keeps the input's order
     first = np.full(count, n, dtype=np.int64)
@@ -132,8 +134,8 @@ def merge_duplicates(points, normals, eps: float, d=None, idx=None, progress=Non
         labels_out.append(labels)
     sizes = np.bincount(labels, minlength=count).astype(np.float64)
 
-    def sums(values):  # per group, an axis at a time with a cancel check between (each
-        out = np.empty((count, 3))  # took up to 0.3 s on 1 M points in a fresh process)
+    def sums(values):  # per group, an axis at a time with a cancel check between (each is
+        out = np.empty((count, 3))  # long on a dense scan: docs/benchmarks.md, *Measurements*)
         for a in range(3):
             if progress is not None:
                 progress.check()
@@ -172,7 +174,8 @@ def requery_after_merge(points, d, idx, labels, progress=None):
     multi[:n_old] = sizes[labels] > 1
     first = np.full(n_new, n_old, dtype=np.int64)
     np.minimum.at(first, labels, np.arange(n_old))
-    # the (N, K) steps in blocks with a cancel check between them (each took 1-2.6 s at once)
+    # the (N, K) steps in blocks with a cancel check between them (at once, each was one of
+    # the longest stretches without a check: docs/benchmarks.md, *How soon a cancel is seen*)
     old_idx = gather(idx, first, progress, BLOCK)
     new_d = gather(d, first, progress, BLOCK)
     again = multi[first] | (sizes > 1) | ~np.isfinite(new_d[:, -1])

@@ -1,7 +1,7 @@
 """Nearest-neighbour queries that can be cancelled.
 
 One ``cKDTree.query`` over millions of points runs for minutes without returning to Python, so
-a cancel request waits until it ends (a neural job on 5 M points spent 19 minutes in one).
+a cancel request waits until it ends (docs/benchmarks.md, *Measurements quoted in the code*).
 These helpers query in blocks of :data:`BLOCK` points and call ``progress.check()`` between
 blocks (well under a second apart), so every caller stops promptly.
 """
@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: points per query block: ~0.05-0.2 s each for k <= 10 on one core
+#: points per query block: a small fraction of a second each for k <= 10 on one core
+#: (docs/benchmarks.md, *Measurements quoted in the code*)
 BLOCK = 1 << 16
 
 
@@ -20,8 +21,8 @@ def query(tree, points: np.ndarray, k: int = 1, progress=None, block: int = BLOC
     them (and, with ``phase``, reporting the share done within ``span`` of it); returns
     (distances, indices) shaped like the one-shot query's. ``order``: a permutation of the
     rows to ask them in (results still by row): neighbouring rows one after another keep the
-    tree's nodes in cache (a self-query in the tree's own order took 1.5 s instead of 2.3 s
-    for 1 M scan points)."""
+    tree's nodes in cache (a self-query in the tree's own order is clearly faster on a dense
+    scan: docs/benchmarks.md, *Dense scans*)."""
     points = np.asarray(points)
     n = len(points)
     kw.setdefault("workers", -1)
@@ -46,9 +47,10 @@ def query(tree, points: np.ndarray, k: int = 1, progress=None, block: int = BLOC
 def touched(shape, dtype, progress=None, block: int = BLOCK) -> np.ndarray:
     """``np.empty(shape, dtype)`` with its memory written in blocks of ``block`` rows, checking
     ``progress`` for a cancel between them. A process's first touch of fresh memory can be
-    slow: on the 2-core VM the tests run on, 192 MB took 1-2.6 s, all of it inside the first
-    query block when that block's rows (in the tree's order) lie all over the output, so a
-    cancel waited that long. Touched in order, the same cost comes in cancellable pieces."""
+    slow on the 2-core VM the tests run on, and all of it fell inside the first query block
+    when that block's rows (in the tree's order) lie all over the output, so a cancel waited
+    that long (docs/benchmarks.md, *How soon a cancel is seen*). Touched in order, the same
+    cost comes in cancellable pieces."""
     out = np.empty(shape, dtype=dtype)
     for start in range(0, len(out), block):
         if progress is not None:
@@ -59,7 +61,8 @@ def touched(shape, dtype, progress=None, block: int = BLOCK) -> np.ndarray:
 
 def gather(array: np.ndarray, rows: np.ndarray, progress=None, block: int = BLOCK):
     """``array[rows]`` in blocks of ``block`` rows, checking ``progress`` for a cancel between
-    them (a one-shot gather of 1 M neighbour lists into fresh memory took 1.6 s)."""
+    them (a one-shot gather of a dense scan's neighbour lists into fresh memory was one of
+    the long stretches in docs/benchmarks.md, *How soon a cancel is seen*)."""
     out = touched((len(rows),) + array.shape[1:], array.dtype, progress, block)
     for start in range(0, len(rows), block):
         if progress is not None:
@@ -69,10 +72,10 @@ def gather(array: np.ndarray, rows: np.ndarray, progress=None, block: int = BLOC
 
 
 def tree_of(points: np.ndarray, progress=None):
-    """A k-d tree for many queries: built by sliding midpoints (``balanced_tree=False``), twice
-    as fast to build on 1 M scan points (0.2 s vs 0.4 s) as the median split and as fast to
-    ask. With ``progress``, a cancel during the build is seen at once (the build itself runs
-    on; see :func:`.progress.cancellable`)."""
+    """A k-d tree for many queries: built by sliding midpoints (``balanced_tree=False``),
+    faster to build on a dense scan than the median split and as fast to ask
+    (docs/benchmarks.md, *Dense scans*). With ``progress``, a cancel during the build is seen
+    at once (the build itself runs on; see :func:`.progress.cancellable`)."""
     from scipy.spatial import cKDTree
 
     from ..progress import cancellable

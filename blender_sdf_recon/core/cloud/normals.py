@@ -188,9 +188,9 @@ def refine_resolution(n_points: int) -> int:
     """Grid of the Poisson refinement rounds for a cloud of ``n_points``: 128 cells at 1,000
     points, scaled with the point spacing (1/sqrt(n) on a surface), in steps of 16 between
     64 and 256. A fixed 128 smoothed denser clouds below the detail their points resolve:
-    on 2,000 / 4,000 / 8,000 of the ground truth's vertices the refined normals scored
-    2.21x / 1.87x / 1.97x the true-normal Chamfer at 128 and 1.99x / 1.34x / 1.25x at this
-    resolution (bench/normals_bench.py, its denser-clouds table)."""
+    on subsets of the ground truth's vertices the refined normals came much nearer the
+    true normals' Chamfer at this resolution than at 128 (docs/benchmarks.md, *Estimated
+    normals → Poisson*, "Denser clouds: the Poisson refinement's grid")."""
     res = 128.0 * np.sqrt(max(int(n_points), 1) / 1000.0)
     return int(np.clip(16 * round(res / 16), 64, 256))
 
@@ -204,9 +204,10 @@ def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int
 
     ``resolution`` None follows the cloud's density (:func:`refine_resolution`). Returns
     (normals, rounds run): at most ``iterations`` rounds, fewer once a round turns the
-    normals by less than ``settle_deg`` degrees on average. Measured on the bunnies
-    (bench/normals_bench.py): bunny-1000 settles after ~9 rounds with no point wrongly
-    oriented; the sparser bunny-500 keeps improving slowly and uses all 12."""
+    normals by less than ``settle_deg`` degrees on average: a denser cloud settles before
+    the cap with no point wrongly oriented, a sparser one keeps improving slowly and uses
+    every round (bench/normals_bench.py; docs/benchmarks.md, *Measurements quoted in the
+    code*)."""
     from ..fields.poisson import solve_field
     from ..meshing.extract import extract_surface
     from ..meshing.grid import DEFAULT_PADDING, make_grid
@@ -233,9 +234,9 @@ def refine_with_poisson(points: np.ndarray, normals: np.ndarray, iterations: int
 
 
 #: clouds up to this size get the Hermite refinement; it factorises a dense (4n+4)^2 matrix
-#: of doubles (0.5 GB at n = 2,000, where the whole estimate took 35 s on 2 cores in
-#: bench/normals_bench.py), and denser clouds need it less (PCA and the Poisson refinement
-#: resolve them better)
+#: of doubles (0.5 GB at n = 2,000, where the whole estimate is the slowest row of
+#: docs/benchmarks.md, *Estimated normals → Poisson*), and denser clouds need it less (PCA and
+#: the Poisson refinement resolve them better)
 HERMITE_MAX_POINTS = 2000
 #: how far the Hermite surface may pass from the points, in the units of the cloud scaled to
 #: [-1, 1] (relaxed interpolation: measured better than exact on the bunnies)
@@ -276,9 +277,9 @@ def refine_with_hermite(points: np.ndarray, normals: np.ndarray,
     has gradient g_i there has a bending energy g^T H g, H from the inverse of its
     interpolation matrix; minimising it over unit g_i, from the given normals, spreads
     information across the whole cloud, where PCA sees 8 neighbours and Poisson smooths.
-    Measured (bench/normals_bench.py): bunny-1000 1.45x -> 1.25x the true-normal Chamfer,
-    bunny-500 1.57x -> 1.38x; 2,000 of the ground truth's vertices 1.99x -> 1.30x (and no
-    point left on the wrong side, from 28).
+    It brings the Chamfer nearer the true normals' than the Poisson refinement alone, on the
+    bunnies and on denser subsets, and leaves no point on the wrong side where the Poisson
+    refinement left some (docs/benchmarks.md, *Estimated normals → Poisson*).
     Dense O(n^3): meant for clouds up to :data:`HERMITE_MAX_POINTS`."""
     from scipy.linalg import lu_factor, lu_solve
     from scipy.optimize import minimize
@@ -370,8 +371,8 @@ def repair(points: np.ndarray, normals: np.ndarray, k: int = 8, progress=None):
     # Votes fix scattered flips, thin parts included. A whole region flipped at once is
     # consistent inside and stays as it is: spanning-tree segments voted by their original
     # normals would catch it on smooth shapes, but on parts thinner than the point spacing the
-    # tree crosses to the other side and a sixth of the points end up wrong, which consistency
-    # checks cannot see (measured in tests/core/cloud/test_poisson_normals.py); Estimate Normals
+    # tree crosses to the other side and many points end up wrong, which consistency checks
+    # cannot see (docs/benchmarks.md, *Measurements quoted in the code*); Estimate Normals
     # re-orients everything instead.
     oriented = vote(points, normals, k, idx=idx)
     flipped = int((np.einsum("ij,ij->i", oriented, normals) < 0).sum())

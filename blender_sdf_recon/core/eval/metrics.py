@@ -93,9 +93,9 @@ def as_surface(obj):
 
 
 #: memory per surface sample of :func:`evaluate` (both surfaces' samples, normals, distances
-#: and the closest-point queries: 163 B per sample between 1 M and 2 M samples on a sphere),
-#: and per entry of EMD's dense cost matrix (float64: 7.6 B between 4,000 and 8,000 points),
-#: with headroom; bench/safety_bench.py, docs/benchmarks.md "Data safety"
+#: and the closest-point queries) and per entry of EMD's dense cost matrix (float64): the
+#: growth of the measured peaks between two sample counts, with headroom (bench/safety_bench.py,
+#: docs/benchmarks.md, *Data safety*, memory of the metrics)
 BYTES_PER_SAMPLE = 200
 BYTES_PER_EMD_PAIR = 9
 #: what the imports, the mesh and its distance tree take besides

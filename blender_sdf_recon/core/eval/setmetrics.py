@@ -435,8 +435,8 @@ def mesh_files(folder, label: str = "mesh") -> list[Path]:
 
 
 #: memory per sampled point per shape of the set metrics (the cloud, its KD-tree and its
-#: reordered copy: 74-99 B with the fixed part, 64 B at the margin; bench/safety_bench.py,
-#: docs/benchmarks.md "Data safety")
+#: reordered copy): the measured peaks per point, with headroom (bench/safety_bench.py,
+#: docs/benchmarks.md, *Data safety*, memory of the metrics)
 SET_BYTES_PER_POINT = 110
 SET_SLACK_BYTES = 256 << 20
 

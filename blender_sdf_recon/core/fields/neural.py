@@ -163,15 +163,15 @@ _PRESET_DEFAULTS = {f.name: f.default for f in fields(NeuralSettings) if f.name 
 #: the values each neural preset sets (every NeuralSettings field except ``_NOT_PRESET``)
 NEURAL_PRESETS: dict[str, dict] = {
     # the default, i.e. the NeuralSettings field defaults; every choice is measured in
-    # bench/fast_ablation.py (docs/benchmarks.md): a 4x128 MLP with a smooth ReLU
-    # (x sigmoid(30x): smooth between sparse points, the sphere within 0.5% where the sharper
-    # x sigmoid(50x) reaches 0.84%, and geometric initialisation still starts it as a sphere
+    # bench/fast_ablation.py (docs/benchmarks.md, *Fast preset ablation*): a 4x128 MLP with a
+    # smooth ReLU (x sigmoid(30x): smooth between sparse points, a rounder sphere than the
+    # sharper x sigmoid(50x), and geometric initialisation still starts it as a sphere
     # SDF), no weight norm or dropout, half the samples close to the surface, nearest-plane
     # targets away from it (right near thin parts), 10% space samples that fix the sign far from
     # the points, every point used for training, random batches of 512, a one-cycle schedule
     # over 2400 steps (more, smaller steps beat fewer big ones at the same cost), in float32
-    # (bfloat16 autocast is no faster at batch 512 on this CPU and its rounding leaves ripples:
-    # sphere normal consistency 0.997 against 0.9999 in float32)
+    # (bfloat16 autocast is no faster at batch 512 on this CPU and its rounding leaves ripples
+    # that lower the sphere's normal consistency)
     "fast": _PRESET_DEFAULTS,
     # the source documents' DeepSDF recipe, unchanged
     "reference": {
@@ -266,8 +266,8 @@ def build_decoder(ns: NeuralSettings, init_radius: float = 0.5):
 def _through_radius(torch, model, radius: float):
     """Shift the output bias so the initial zero level set passes through ``radius``. SAL's
     initialisation is exact for ReLU only: a smooth ReLU adds an offset (with x*sigmoid(30x) the
-    initial sphere had radius ~0.9 instead of 0.5, and runs of a few dozen steps then found no
-    surface at all)."""
+    initial sphere was far larger than asked, and runs of a few dozen steps then found no
+    surface at all; docs/benchmarks.md, *Measurements quoted in the code*)."""
     gen = torch.Generator().manual_seed(0)
     d = torch.randn(4096, 3, generator=gen)
     d = d / d.norm(dim=1, keepdim=True) * radius
@@ -413,8 +413,9 @@ class Samples:
         rng = rng or self.rng
         near = len(self.train_idx) * self.ns.samples_per_point
         space = int(round(self.ns.space_samples * near)) if self.ns.space_samples > 0 else 0
-        # one allocation for both kinds, written in cancellable blocks: joining 30 M surface
-        # samples and 3 M space samples by np.concatenate took 7.9 s that no cancel could stop
+        # one allocation for both kinds, written in cancellable blocks: joining the surface
+        # and space samples by np.concatenate was a long stretch that no cancel could stop
+        # (docs/benchmarks.md, *How soon a cancel is seen*)
         x, y = self._expand(self.train_idx, "train", rng, extra=space)
         if space:
             if self._space is None:
@@ -445,19 +446,20 @@ class SpaceSampler:
 
     The sign used to come from the tangent method too (the nearest plane, or the region's
     side), and one wrongly oriented normal then turned a whole band or region: on the thin
-    stick figure with 10% of its normals flipped and repaired (14 of 1,000 left wrong on limbs
-    thinner than the spacing) the decoder reached 0.206% Chamfer against 0.080% with clean
-    normals. The Poisson indicator integrates every point, so a few wrong normals do not move
-    its sign far from the surface: 0.103% from the same repaired normals, the clean clouds
-    unchanged (bench/repair_bench.py).
+    stick figure with flipped normals repaired (a few left wrong on limbs thinner than the
+    spacing) the decoder's Chamfer was several times that with clean normals. The Poisson
+    indicator integrates every point, so a few wrong normals do not move its sign far from the
+    surface: most of that loss is gone, the clean clouds unchanged (bench/repair_bench.py;
+    docs/benchmarks.md, *Reconstruction after Repair Normals*).
 
     Samples whose target is under ``min_distance`` are dropped: near the surface a nearest plane
     is a facet (it sags between points), and the surface samples describe that region better;
     beyond the loss's clamp distance only the sign matters, which is what these samples are
     for."""
 
-    #: cells of the Poisson grid that signs the samples (a 64- and a 128-cell grid gave the
-    #: same results; the samples lie at least the loss clamp, about two cells, from the surface)
+    #: cells of the Poisson grid that signs the samples (a finer grid gave the same results:
+    #: docs/benchmarks.md, *Measurements quoted in the code*; the samples lie at least the loss
+    #: clamp, about two cells, from the surface)
     SIGN_RESOLUTION = 64
 
     def __init__(self, points, normals, padding=0.1, coarse=32, progress=None, bounds=None):
@@ -480,7 +482,8 @@ class SpaceSampler:
             progress=CheckOnly(progress))
 
     #: samples drawn at a time, a cancel checked between: a tangent-plane query and a
-    #: trilinear sign lookup each (about 0.2 s on one core; 65,536 took 0.9 s)
+    #: trilinear sign lookup each, a fraction of a second on one core (docs/benchmarks.md,
+    #: *Measurements quoted in the code*)
     BLOCK = 1 << 14
 
     def draw(self, count, rng, min_distance=0.0, out=None):
@@ -601,9 +604,9 @@ def train(points: np.ndarray, normals: np.ndarray, settings: ReconstructionSetti
 
 def _train(points, normals, settings, progress):
     progress = ensure(progress)
-    # importing torch (1.6 s; prepare_field has done it when it called this) and its
-    # optimisers (the first AdamW: 1.5 s) cannot check for a cancel by themselves; both run
-    # beside a thread that does
+    # importing torch (prepare_field has done it when it called this) and its optimisers
+    # (building the first AdamW) take long and cannot check for a cancel by themselves; both
+    # run beside a thread that does (docs/benchmarks.md, *How soon a cancel is seen*)
     torch = cancellable(progress, load_torch)
     ns = settings.neural
     seed = settings.seed
@@ -669,7 +672,8 @@ def _train(points, normals, settings, progress):
             n = len(x_new)
             batch = min(ns.batch_size, n)
             steps_per_epoch = max(1, n // batch)
-        # 1.6 s for 30 M samples, which cannot check for a cancel by itself
+        # long for tens of millions of samples, and it cannot check for a cancel by itself
+        # (docs/benchmarks.md, *How soon a cancel is seen*)
         perm = cancellable(progress, torch.randperm, n, generator=gen).to(device)
         running, count = 0.0, 0
         for b in range(steps_per_epoch):
@@ -926,7 +930,7 @@ def prepare_field(points, normals, settings: ReconstructionSettings, progress=No
         _check_fits(field, points, ns.load_model)
         info["trained"] = trained
         return field, info
-    cancellable(progress, load_torch)  # importing torch (1.6 s) cannot check for a cancel itself
+    cancellable(progress, load_torch)  # importing torch is slow and cannot check for a cancel
     threads = set_threads(ns.threads)
     trained = train(points, normals, settings, progress)
     trained.padding = settings.padding

@@ -45,14 +45,14 @@ COARSE_SIGMA = 1.0
 MARGIN_SIGMAS = 2.0
 #: grids up to this many cells a side are solved densely: the automatic resolution's floor
 #: for Poisson, where sparse clouds are; the dense solve there is the one bench/sweep_bench.py
-#: measured (at 256 cells the sparse solve scored 9 % worse than 128 on a 500-point rounded box,
-#: the dense one 8 % better: where points are far apart, the field between them depends on the
-#: periodic domain, which the two solvers size differently)
+#: measured (at 256 cells the sparse solve scored worse than 128 on a sparse rounded box, the
+#: dense one better: where points are far apart, the field between them depends on the
+#: periodic domain, which the two solvers size differently; docs/benchmarks.md, *Sparse clouds*)
 DENSE_CELLS = 192
 #: the coarse grid's cells along its longest side stay at or under this: a finer coarse grid
-#: means a narrower margin per block (2 coarse widths) but a larger dense solve; at 1,024
-#: cells on 1 M points, 256 (ratio 4) spent 14 s in the blocks, 128 (ratio 8) 29 s (the CLI's
-#: --json `seconds_blocks`, one run each, before the blocks' matmul interpolation)
+#: means a narrower margin per block (2 coarse widths) but a larger dense solve; on a dense
+#: scan, ratio 4 spent far less time in the blocks than ratio 8 did (docs/benchmarks.md,
+#: *Measurements quoted in the code*)
 COARSE_CELLS = 256
 #: coarse cells added to the coarse grid's periodic domain (the dense solve adds 4 fine
 #: cells): where Poisson closes a hole, the surface depends on how near the shape's periodic
@@ -73,9 +73,10 @@ THREADS = 4
 #: a block is solved when a point lies within this many fine voxels of it
 POINT_REACH = 4
 #: the fit to the points (``poisson.fit``): the largest distance, in fine voxels, one point's
-#: residual may move the surface (the residuals of a dense cloud are the Gaussian's bias, a few
-#: hundredths of a voxel, 0.29 at the 99th percentile on 1 M bunny points; larger ones sit
-#: where Poisson closes a hole, and pulling the closing surface onto the hole's rim folds it)
+#: residual may move the surface (the residuals of a dense cloud are the Gaussian's bias, a
+#: small fraction of a voxel, and the clamp sits below their 99th percentile (docs/benchmarks.md,
+#: *Dense scans*, "How the fit was set"); larger ones sit where Poisson closes a hole, and
+#: pulling the closing surface onto the hole's rim folds it)
 FIT_CLAMP = 0.2
 #: the 8-neighbour areas (pi r^2, r the mean distance to 8 neighbours) sum to about this many
 #: times the surface's area for a uniform random sample (E[r] = 1.97 / sqrt(pi density)):
@@ -338,8 +339,8 @@ class SparsePoissonField:
 
 
 #: active blocks per (blocks along the longest side)^2 when no points are given (the panel's
-#: estimate): a closed surface filling the padded box; the bunny measured 3.05 at 1,024 cells
-#: (3,125 blocks) and 3.46 at 2,048 (14,183)
+#: estimate): a closed surface filling the padded box, a little above what the bunny's dense
+#: scans flag at 1,024 and 2,048 cells (their block counts: docs/benchmarks.md, *Dense scans*)
 BLOCKS_PER_AREA = 3.5
 
 
@@ -354,8 +355,9 @@ def estimate_bytes(grid: Grid, points: np.ndarray | None = None, block: int = BL
     # spectra, then the float64 crop and its spline coefficients
     coarse_bytes = coarse * (8 + 4 + 4 + 4) + 2 * 8 * float(np.prod(cshape, dtype=np.float64))
     if points is not None and len(points):
-        # every 4th point of a dense cloud flags the same blocks (1 M bunny points: 3,125 of
-        # them, 0.03 s instead of 0.12, and the estimate is asked several times a job)
+        # every 4th point of a dense cloud flags the same blocks in a fraction of the time
+        # (docs/benchmarks.md, *Measurements quoted in the code*), and the estimate is asked
+        # several times a job
         stride = max(1, len(points) // 250_000)
         active = len(point_blocks(points[::stride], grid, block)) * 1.08  # + coarse surface
     else:
@@ -449,7 +451,8 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
 
     # the points reordered by cell (their lattice coordinates, weighted normals and areas), so
     # that a padded box's points are contiguous runs of a few more than it holds; from the
-    # input order, a block's 27 neighbours' points (19 M rows for 1 M points) cost 1.5 s a loop
+    # input order, a block's 27 neighbours' points were many times the cloud and cost a large
+    # share of the fit (docs/benchmarks.md, *Dense scans*)
     u_all = (points - origin) / h
     cells = _PointCells(u_all, nb * (B // CELL))
     u_all = u_all[cells.order]
@@ -477,7 +480,8 @@ def prepare_field(points, normals, grid: Grid, settings, progress=None, areas=No
                       c0[2] + 2: c0[2] + 2 + kc]
         if csub.shape != (kc, kc, kc):
             csub = np.pad(csub, [(0, kc - s) for s in csub.shape], mode="edge")
-        # separable: x, then y (batched over x), then z (matmul: 14x tensordot's speed here)
+        # separable: x, then y (batched over x), then z (matmul: far faster than tensordot
+        # here; docs/benchmarks.md, *Measurements quoted in the code*)
         vol = (interp @ csub.reshape(kc, kc * kc)).reshape(B + 1, kc, kc)
         vol = np.matmul(interp, vol) @ interp.T
         if len(sel):
@@ -560,9 +564,9 @@ def fit_width(fit: float, areas, h: float) -> float:
     cleaning measures it), narrowed in proportion where the grid is coarser than that: the
     automatic resolution stops at 2,048 cells, so 10 M bunny points get a voxel of about 1
     spacing instead of 1/1.4. There, 0.75 voxels averaged each residual over more points than
-    it does at 1 M and smoothed away the detail they carry: 0.5 voxels raised normal
-    consistency from 0.99706 to 0.99713 and lowered Chamfer by about 1 % (scratch runs, the dense
-    bench's 10 M cloud). A finer grid than that keeps ``fit``."""
+    it does at 1 M and smoothed away the detail they carry: a narrower width raised normal
+    consistency and lowered Chamfer (docs/benchmarks.md, *Dense scans*, "What closed the 10 M
+    gap"). A finer grid than that keeps ``fit``."""
     if not fit > 0 or not len(areas):
         return fit
     typical = math.sqrt(float(np.median(areas)) / math.pi)
@@ -575,8 +579,9 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
 
     ``residual`` is each point's signed distance to the surface as solved (its field value
     minus the iso level, over its gradient; positive outside). The Gaussian of the solve
-    leaves a bias there that follows the curvature (on 1 M bunny points, before the fit, the
-    mesh's mean distance to the truth along the points was twice Open3D's screened solve's).
+    leaves a bias there that follows the curvature (before the fit, the mesh's distance to the
+    truth along the points was well above Open3D's screened solve's: docs/benchmarks.md,
+    *Dense scans*).
     The residuals, clamped to :data:`FIT_CLAMP` voxels, are averaged around every lattice
     point with area weights and a Gaussian of ``width`` voxels (a normalised convolution:
     splat ``a r`` and ``a``, blur both, divide), faded out away from the points
@@ -642,7 +647,7 @@ def fit_blocks(blocks, grid: Grid, block: int, u_all, areas, residual, width: fl
                         detail=f"fitting block {done:,} of {len(keys):,}")
 
     # one thread: its matrix products use the BLAS's own threads, and two Python threads made
-    # the pass slower (1 M points: 3.9-4.0 s against 3.4-3.6 s, two runs each)
+    # the pass slower (docs/benchmarks.md, *Dense scans*)
     for done, delta in _in_order(correction, keys, 1, progress, 16, report):
         if delta is not None:  # in place: each correction reads its own block only
             block_values = blocks[keys[done]]

@@ -78,14 +78,14 @@ def make_grid(points: np.ndarray, resolution: int, padding: float,
     return Grid(tuple(float(v) for v in origin), float(spacing), tuple(c + 1 for c in cells))
 
 
-#: the automatic resolution: voxels per typical point spacing (1 M points on the bunny, spacing
-#: 1/718 of the padded box: 1024 cells, Open3D's depth 10)
+#: the automatic resolution: voxels per typical point spacing (chosen so that 1 M points on the
+#: bunny get 1024 cells, Open3D's depth 10; docs/benchmarks.md, *Measurements quoted in the code*)
 AUTO_VOXELS_PER_SPACING = 1.4
 #: grid cells are rounded up to a multiple of this by the automatic choice
 AUTO_MULTIPLE = 32
-#: a closed surface's area over its box's longest side squared (the bunny 2.36, a sphere
-#: 3.14, a flat scan 1): the typical spacing before cleaning has measured it is
-#: 1.1 sqrt(area / points)
+#: a closed surface's area over its box's longest side squared (a sphere pi, a flat scan 1,
+#: the bunny near this value: docs/benchmarks.md, *Measurements quoted in the code*): the
+#: typical spacing before cleaning has measured it is 1.1 sqrt(area / points)
 AREA_PER_SIDE2 = 2.4
 
 
@@ -106,10 +106,10 @@ TREE_BYTES = 100
 
 
 #: bytes any job may hold beyond its stages' arrays, whatever its size: the peak of one
-#: 300 k-point Poisson job (cleaning's stage) measured 145-166 MB from process to process, a
-#: spread that does not grow with the points (cleaning alone 141.6 MB in three runs). numpy's
-#: huge-page advice is the likely cause (it backs arrays of 4 MB or more with 2 MB pages; one
-#: pair of runs measured 162 MB with it and 145 MB without), not a proven one
+#: Poisson job (cleaning's stage) moves by about this much from process to process, a spread
+#: that does not grow with the points. numpy's huge-page advice is the likely cause (it backs
+#: arrays of 4 MB or more with 2 MB pages; a pair of runs with and without it differed by
+#: about the spread), not a proven one (docs/benchmarks.md, *Measurements quoted in the code*)
 SLACK_BYTES = 32 * 1024**2
 
 

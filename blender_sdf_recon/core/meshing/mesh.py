@@ -171,8 +171,8 @@ def taubin_smooth(mesh: Mesh, passes: int = 1, steps: tuple[float, float] = TAUB
         x0[:] = x
         for _ in range(passes):
             for step in steps:
-                # checked twice a step: one coordinate's step over 20 M faces (10 M points) is
-                # about 1 s
+                # checked twice a step: one coordinate's step over a 10 M-point scan's mesh
+                # is long (docs/benchmarks.md, *Measurements quoted in the code*)
                 if progress is not None:
                     progress.check()
                 np.take(x, a, out=s)

@@ -27,8 +27,9 @@ The field
     sample noise). The zero crossings, so the mesh, do not depend on ``s``; only the adaptive
     extraction's "near the surface" test does. Scaling by ``w`` itself (a first-order
     distance) saturates under one cell at grid 128, and the extraction then refines every
-    block: ten times the field evaluations for the same mesh (bench/occupancy_bench.py, the
-    sweep's "field scaled by the transition width").
+    block: many times the field evaluations for the same mesh (bench/occupancy_bench.py, the
+    sweep's "field scaled by the transition width"; docs/benchmarks.md, *Measurements quoted
+    in the code*).
 
 Pieces far from the points (:func:`far_pieces`)
     Beyond the surface samples' band only the space samples label the decoder, and between them

@@ -122,7 +122,7 @@ METHOD = Method(
     description="Spectral Poisson surface reconstruction (Shape As Points)",
     settings=PoissonSettings, prepare=prepare,
     # the solve holds the field on the lattice, so there is no "evaluating grid" phase; shares
-    # as measured at 1 M points (cleaning 6 s, solve 14 s, meshing 3 s)
+    # as measured on a dense scan (docs/benchmarks.md, *Measurements quoted in the code*)
     phases={"cleaning": 0.25, "normals": 0.05, "solving": 0.57, "evaluating grid": 0.0,
             "meshing": 0.13},
     grid_memory=grid_memory, memory=memory, auto_resolution=(AUTO_MIN, 2048),

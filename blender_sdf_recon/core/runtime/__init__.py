@@ -78,9 +78,9 @@ def training_threads(requested: int = 0) -> int:
     """The CPU threads torch trains with: ``requested``, or for 0 one fewer than the cores
     (at least one). Every training step waits for its slowest thread, so a thread whose core
     is busy with anything else (Blender drawing its window, another program) stalls the whole
-    step: on a 2-core machine beside one busy process, the fast preset trained in 37 s with
-    two threads and 9.9 s with one (8.3 s and 9.6 s on the quiet machine), the reference
-    network 3.1x slower with two (bench/threads_bench.py)."""
+    step: on a 2-core machine beside one busy process, both presets trained several times
+    slower with two threads than with one, while two gained little on the quiet machine
+    (bench/threads_bench.py; docs/benchmarks.md, *Neural training by torch threads*)."""
     if requested > 0:
         return int(requested)
     return max(1, available_cores() - 1)

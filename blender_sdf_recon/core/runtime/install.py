@@ -610,7 +610,8 @@ class _PipProgress:
             return
         self._last_size_at = now
         written = _tree_bytes(self.staging) + _tree_bytes(self.scratch)
-        # wheels unpack to about 3x their size (torch: 0.19 GB -> 0.8 GB)
+        # wheels unpack to about 3x their size (torch's, measured: docs/benchmarks.md,
+        # *Measurements quoted in the code*)
         expected = max(3 * self.downloaded, 1)
         self.progress.update("installing", min(0.95, written / expected),
                              detail=f"unpacking: {written / 1e6:.0f} MB written")

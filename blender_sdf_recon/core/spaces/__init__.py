@@ -31,10 +31,11 @@ BUILTIN = (
 
 
 #: DeepSDF's: mean |SDF| at the points (unit-sphere units) above which the report warns that
-#: the cloud is far from the space: twice the largest residual of unseen sofas in a sofa space
-#: (0.0047, clean, partial and sparse alike) and below the other shapes tried (a stick figure
-#: 0.011, a sphere 0.022), though not a rounded box, which a sofa space fits at 0.0039: a shape
-#: the space can make is not "far" (bench/space_bench.py, docs/benchmarks.md, shape spaces)
+#: the cloud is far from the space: about twice the largest residual of unseen sofas in a sofa
+#: space (clean, partial and sparse alike) and below the other shapes tried (a stick figure, a
+#: sphere), though not a rounded box, which a sofa space fits as well as a sofa: a shape the
+#: space can make is not "far" (bench/space_bench.py; docs/benchmarks.md, the `spaces`
+#: section, its fit residuals)
 RESIDUAL_WARNING = 0.01
 
 
@@ -54,7 +55,7 @@ class SpaceModel:
     requires: tuple = ("torch",)
     #: fit residual (``fit``'s ``info["residual"]``, unit-sphere units) above which the Prior
     #: method warns that the cloud is far from the space; None: the model's residual does not
-    #: tell its shapes from others (measured), so no warning is given
+    #: tell its shapes from others (each such model's plug-in says why), so no warning is given
     residual_warning: float | None = RESIDUAL_WARNING
     #: whether the space has a latent code per shape (training shapes by name, interpolation,
     #: the nearest training shape); False for a feed-forward model whose "code" is what it

@@ -13,7 +13,8 @@ def train(collection, settings, progress=None, log=None):
     from . import model as autodecoder
 
     progress = ensure(progress)
-    # the samples of 64 sofas take ~4 min uncached (nothing cached), the fast training ~2.5
+    # the shares of sampling 64 sofas uncached (nothing cached) and of the fast training, as
+    # measured (docs/benchmarks.md, the `spaces` section, and *Measurements quoted in the code*)
     progress.set_phases({"sampling": 0.3, "training": 0.7})
     names = list(collection.train)
     by_name = collection_mod.samples(collection, names, progress=progress)

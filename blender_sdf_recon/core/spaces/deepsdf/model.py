@@ -255,8 +255,9 @@ def check_decoder_size(ds: DeepSDFSettings, what: str = "the decoder") -> None:
                             "narrower layers.")
 
 
-#: decoder weights x rows one CPU core gets through per second, forward and backward (the
-#: reference decoder: 16384 rows in 3.3 s), and the seconds an automatic chunk aims at
+#: decoder weights x rows one CPU core gets through per second, forward and backward (timed
+#: on the reference decoder: docs/benchmarks.md, *Measurements quoted in the code*), and the
+#: seconds an automatic chunk aims at
 _CPU_WEIGHT_ROWS_PER_SECOND = 9e9
 _CHUNK_SECONDS = 0.33
 
@@ -801,8 +802,8 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
 
     The data term is a plain L1: every target lies within the training clamp, and clamping the
     prediction as training does leaves no gradient at all while the code's surface is farther
-    than the clamp from the points (a fit of the large sphere from a code near zero stalled at
-    a mean |f| of 0.38 that way).
+    than the clamp from the points (a fit of the large sphere from a code near zero stalled
+    far from it that way: docs/benchmarks.md, *Measurements quoted in the code*).
 
     ``init``: ``"random"`` (N(0, code_std^2), seeded), ``"zero"``, or a code to start from.
     Adam with ``lr``, reduced x0.1 at half the iterations (DeepSDF's reconstruct.py); each

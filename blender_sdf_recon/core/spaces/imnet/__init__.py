@@ -13,7 +13,8 @@ def train(collection, settings, progress=None):
     from . import model as imnet
 
     progress = ensure(progress)
-    # voxelising 64 sofas takes ~1 min uncached (nothing cached), training ~5 min
+    # the shares of voxelising 64 sofas uncached (nothing cached) and of training them, as
+    # measured (docs/benchmarks.md, *Measurements quoted in the code*)
     progress.set_phases({"voxelising": 0.15, "training": 0.85})
     names = list(collection.train)
     # the three standard resolutions always (one cache for every recipe), 128 when asked
@@ -46,8 +47,9 @@ MODEL = SpaceModel(
                 "Zhang 2019)",
     settings=IMNetSettings, presets=IMNET_PRESETS, make_settings=imnet_preset,
     train=train, load=load, fit=fit, field=field,
-    # the first-order distance |f - 0.5| / |grad f| of a fitted fast sofa space was 0.035 to
-    # 0.096 for unseen sofas and 0.064 for a sphere (bench/imnet_bench.py): no threshold
-    # separates them, so the Prior method reports the residual without a warning
+    # the first-order distance |f - 0.5| / |grad f| of a fitted fast sofa space put a sphere
+    # inside the range of the unseen sofas (bench/imnet_bench.py; docs/benchmarks.md,
+    # *Measurements quoted in the code*): no threshold separates them, so the Prior method
+    # reports the residual without a warning
     residual_warning=None,
 )

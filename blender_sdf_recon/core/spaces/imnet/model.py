@@ -216,16 +216,15 @@ _FAST = defaults(IMNetSettings)
 
 IMNET_PRESETS: dict[str, dict] = {
     # the field defaults, chosen by bench/imnet_ablation.py on 64 sofas (one thread, equal
-    # training time; docs/benchmarks.md, "imnet-ablation"): straight to 64^3 reached volume
-    # IoU 0.84 on unseen sofas where progressive 16-32-64 reached 0.69 (its coarse stages
-    # still predicted "outside" everywhere when they ended); 4 shapes x 1024 points per step
-    # beat 8 x 2048 (more, cheaper steps); the encoder's rate is a tenth of the decoder's
-    # (at the same rate it stalls, see encoder_lr). 800 epochs: thin parts come late, chairs'
-    # legs and backs after 300-600 passes (unseen chairs' Chamfer-L2 median x1e-3 at width 256:
-    # 100 epochs 72, 200 43, 300 39, 400 25, 600 9.2, 800 7.6). Width 512 (it was 256): on 6
-    # unseen chairs 22.3 at 300 epochs (256: 38.5), 4.8 at 800 (256: 7.6); in bench/
-    # imnet_bench.py unseen chairs' mean 4.9 (256: 7.0), sofas 0.35 (0.37), for 1.6-2.1x the
-    # training time (sofas 1,766 s against 1,117 s on one core; docs/benchmarks.md, "imnet")
+    # training time; docs/benchmarks.md, *IM-AE recipes at equal training time*): straight to
+    # 64^3 reached a clearly higher volume IoU on unseen sofas than progressive 16-32-64 (its
+    # coarse stages still predicted "outside" everywhere when they ended); 4 shapes x 1024
+    # points per step beat 8 x 2048 (more, cheaper steps); the encoder's rate is a tenth of the
+    # decoder's (at the same rate it stalls, see encoder_lr). 800 epochs: thin parts come late,
+    # chairs' legs and backs after 300-600 passes (the unseen chairs' error epoch by epoch is in
+    # docs/benchmarks.md, *IM-NET on chairs and sofas*, "Along the way to 800 epochs"). Width
+    # 512 (it was 256): the chairs' reconstruction error fell at every epoch count, the sofas'
+    # stayed as it was, for a longer training ("What the width changed", same section)
     "fast": _FAST,
     # the document's networks (decoder 2048-1024-512-256-128 with the input copied into every
     # layer, encoder 32-64-128-256 channels to a 128-d feature, Adam 5e-5 with beta1 0.5, one
@@ -291,18 +290,16 @@ class GANSettings:
 
 _GAN_FAST = defaults(GANSettings)
 GAN_PRESETS = {
-    # chosen on the sofa and chair spaces of bench/imnet_bench.py (docs/benchmarks.md). The
-    # iterations by a feature-space check (COV / MMD of 48 generated features against the 16
-    # test shapes' encoded ones, Euclidean, mean of 5 seeds; Gaussian: sofa 0.91 / 0.267,
-    # chair 0.84 / 0.344): sofa 2,000 0.69 / 0.352, 6,000 0.83 / 0.284, 15,000 0.91 / 0.263,
-    # 30,000 0.83 / 0.255; chair 15,000 0.76 / 0.334, 30,000 0.80 / 0.326; width 512 or lr 3e-4
-    # at 6,000-10,000 no better. 15,000 iterations: about 4.5 min on one core. Re-checked on
-    # the 800-epoch, 256-wide sofa space, on meshes, against 16 fresh validation sofas (a
-    # collection of seed 1, not the test split), mean of generation seeds 0-4: 15,000
-    # iterations COV 88.8 %, MMD-CD 1.804e-3; 30,000 86.2 %, 1.803e-3; the Gaussian 86.2 %,
-    # 1.892e-3. On the 512-wide sofa space (the IM-AE preset since): 7,500 70.0 %, 1.806;
-    # 15,000 67.5 %, 1.850; 30,000 81.2 %, 1.867; the Gaussian 80.0 %, 1.834: no count wins
-    # on both, 15,000 kept
+    # chosen on the sofa and chair spaces of bench/imnet_bench.py (docs/benchmarks.md, *IM-NET
+    # on chairs and sofas*). The iterations by a feature-space check (COV / MMD of 48 generated
+    # features against the 16 test shapes' encoded ones, Euclidean, mean of 5 seeds): 15,000
+    # reached the Gaussian's on sofas where fewer fell short and more did no better; a wider
+    # generator or a higher rate was no better. Re-checked on meshes against 16 fresh
+    # validation sofas (a collection of seed 1, not the test split): on the 256-wide sofa
+    # space 15,000 beat the Gaussian on both COV and MMD; on the 512-wide one (the IM-AE preset
+    # since, bench/imnet_gan_check.py) no count wins on both, 15,000 kept (the figures: same
+    # section, "An earlier stop's notes on the IM-GAN preset" and "The IM-GAN's iterations
+    # re-checked"; the time: *Measurements quoted in the code*)
     "fast": _GAN_FAST,
     # the document's table: 128 -> 2048 -> 2048 -> 128 and 128 -> 2048 -> 2048 -> 1, Adam lr
     # 5e-5, betas (0.5, 0.999), eps 1e-8, batch 50; WGAN-GP's own lambda 10 and 5 critic steps;
@@ -358,8 +355,8 @@ def build_decoder(latent_dim: int, width: int, num_layers: int, skip: bool = Tru
 
     The feature (in (0, 1), the encoder's sigmoid) enters as ``2 z - 1``: a fresh encoder
     gives every shape about 0.5, and 128 inputs of 0.5 copied into every layer act as a large
-    random bias that slowed learning the shape ~3x (one sofa, 600 steps: loss 0.072 with the
-    raw feature, 0.023 centred, 0.014 with no feature at all)."""
+    random bias that slowed learning the shape several times over (docs/benchmarks.md,
+    *Measurements quoted in the code*)."""
     torch = load_torch()
     nn = torch.nn
 

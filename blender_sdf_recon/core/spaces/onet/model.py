@@ -53,15 +53,16 @@ Batch normalisation at inference
     points it is evaluated with (the adaptive extraction asks in batches of every size). After
     training the running averages are replaced by the exact averages over one pass of
     training batches (:func:`recalibrate`): ONet's exponential average (momentum 0.1) follows
-    the last few batches, which on a short run with a high rate swing from step to step (fast
-    preset on 64 sofas, 4 shapes per step, 22 epochs: volume IoU of the unseen sofas 0.27
-    with the running averages, 0.62 recalibrated).
+    the last few batches, which on a short run with a high rate swing from step to step (on a
+    short fast-preset run on 64 sofas, recalibrating raised the unseen sofas' volume IoU by
+    far: docs/benchmarks.md, *Measurements quoted in the code*).
 
 Extraction field
     ``(threshold - sigmoid(logit)) * TRANSITION`` (IM-NET's :data:`.imnet.TRANSITION`),
     negative inside. ONet meshes its point-cloud model at probability 0.2 (the ``threshold``
     setting, the reference preset's); 0.5 is the default: the fast sofa space's unseen sofas
-    reached volume IoU 0.69 at 0.5, 0.65 at 0.2.
+    reached a higher volume IoU at 0.5 than at 0.2 (bench/space_checks.py; docs/benchmarks.md,
+    the `compare` section, "Reading the table against the document's Table 1").
 
 Model files
     :meth:`Space.save` writes encoder, decoder (with the batch-norm statistics) and the codes
@@ -176,9 +177,10 @@ _FAST = defaults(ONetSettings)
 ONET_PRESETS: dict[str, dict] = {
     # the field defaults, for 64 shapes in minutes on one CPU thread: narrower networks than
     # ONet's, 8 shapes per step, 1024 points per shape, a five times higher rate. On the 64
-    # training sofas of out/bench/space/sofa, 200 s of one thread each, the volume IoU of the
-    # 16 unseen sofas was 0.67 with this; 0.65 with encoder width 64, 2048 points and rate
-    # 3e-4 (fewer epochs in the time); 0.55 and 0.62 at rate 1e-3 with 8 and 4 shapes per step
+    # training sofas of out/bench/space/sofa, at equal training time, this gave the unseen
+    # sofas the highest volume IoU of the variants tried (a wider encoder with more points and
+    # a lower rate: fewer epochs in the time; a higher rate; docs/benchmarks.md,
+    # *Measurements quoted in the code*)
     "fast": _FAST,
     # ONet's point-cloud completion recipe (autonomousvision/occupancy_networks):
     # configs/pointcloud/onet.yaml: encoder pointnet_resnet with hidden_dim 512, c_dim 512,

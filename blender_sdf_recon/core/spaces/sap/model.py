@@ -174,10 +174,10 @@ _FAST = defaults(SapNetSettings)
 
 SAPNET_PRESETS: dict[str, dict] = {
     # the field defaults, sized for one thread of a 2-core CPU by equal-time runs on the
-    # 64 bench sofas (200 s each, test loss on 8 unseen sofas): an encoder grid of 16 reached
-    # a 6x lower loss than 32 (each epoch 3x cheaper: torch's CPU convolutions dominate);
-    # smoothing 1 voxel (SAP's width) halved the test sofas' Chamfer-L2 of 2 voxels; 3 offsets
-    # per point and a rate of 2e-3 gained nothing
+    # 64 bench sofas (test loss on 8 unseen sofas): an encoder grid of 16 reached a far lower
+    # loss than 32 (each epoch much cheaper: torch's CPU convolutions dominate); smoothing
+    # 1 voxel (SAP's width) beat 2 voxels on the test sofas' Chamfer-L2; 3 offsets per point
+    # and a rate of 2e-3 gained nothing (docs/benchmarks.md, *Measurements quoted in the code*)
     "fast": _FAST,
     # SAP's configs/learning_based/noise_small/ours.yaml: grid_res 128, psr_sigma 2,
     # psr_tanh, num_offset 7, c_dim = hidden_dim = decoder hidden_size 32, encoder
@@ -664,9 +664,9 @@ class Space:
         ``code``: their numpy Poisson solve on the :data:`FIELD_RESOLUTION` grid with the
         ``field_sigma`` smoothing (voxels of that grid). Not the training smoothing: the
         predicted points are placed for the loss on the smoothed training grid, and meshing
-        them without smoothing halved the Chamfer-L2 of the bench sofas (0.61 -> 0.31 x 1e-3
-        at noise 0.005 and 0.97 -> 0.68 at 0.025 on 8 unseen sofas; 0.40 -> 0.20 on 8
-        training sofas; bench/space_checks.py)."""
+        them without smoothing lowered the Chamfer-L2 of the bench sofas, unseen and training,
+        at both noise levels (bench/space_checks.py; docs/benchmarks.md, the `compare` section,
+        "Reading the table against the document's Table 1")."""
         from ...methods.sap import indicator_field
         from .. import unit_grid
 
