@@ -101,7 +101,7 @@ SIZING = """
 import json, sys, time
 import numpy as np
 """ + HWM + """sys.path.insert(0, sys.argv[1])
-from blender_sdf_recon.core import pointio
+from blender_sdf_recon.core.io import pointio
 strategy, path, count = sys.argv[2], sys.argv[3], int(sys.argv[4])
 block = np.full((pointio.CHUNK_BYTES // 74, 3), 0.5)
 start = hwm()

@@ -30,7 +30,8 @@ from common import ROOT, SHARED, table, update_doc
 # fork and exec on Linux), above what it held before the measured call
 MEMORY_CHILD = r"""
 import json, sys
-from blender_sdf_recon.core import metrics, setmetrics, shapes
+from blender_sdf_recon.core.data import shapes
+from blender_sdf_recon.core.eval import metrics, setmetrics
 def hwm():
     with open("/proc/self/status") as fh:
         return next(int(l.split()[1]) * 1024 for l in fh if l.startswith("VmHWM:"))

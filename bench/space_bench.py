@@ -260,7 +260,7 @@ def report(results: dict, test: list[str], ns) -> None:
                   f" of {len(dropped)} ({sum(dropped)} pieces in all)."]
     far = results.get("far_clouds")
     if far:
-        from blender_sdf_recon.core.methods.prior import RESIDUAL_WARNING
+        from blender_sdf_recon.core.spaces import RESIDUAL_WARNING
 
         own = [r["residual"] for k, r in runs.items() if k.endswith("/prior") and "residual" in r]
         lines += ["", f"Fit residual (mean distance of the fitted surface from the points, "

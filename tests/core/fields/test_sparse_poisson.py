@@ -229,7 +229,7 @@ def hwm():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
 from blender_sdf_recon import core
-from blender_sdf_recon.core import shapes
+from blender_sdf_recon.core.data import shapes
 n, res = int(sys.argv[1]), int(sys.argv[2])
 p, normals = shapes.sample("torus", n, seed=0)
 settings = core.ReconstructionSettings(method="poisson", resolution=res)

@@ -50,7 +50,8 @@ def hwm():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
 from blender_sdf_recon import core
-from blender_sdf_recon.core import grid as gridmod, shapes
+from blender_sdf_recon.core.data import shapes
+from blender_sdf_recon.core.meshing import grid as gridmod
 method, n = sys.argv[1], int(sys.argv[2])
 p, normals = shapes.sample("torus", n, seed=0)
 settings = core.ReconstructionSettings(method=method, resolution=96)

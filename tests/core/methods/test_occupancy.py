@@ -237,7 +237,7 @@ def hwm():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) * 1024
 from blender_sdf_recon import core
-from blender_sdf_recon.core import shapes
+from blender_sdf_recon.core.data import shapes
 p, normals = shapes.sample("torus", int(sys.argv[1]), seed=0)
 settings = core.ReconstructionSettings(method="occupancy", resolution=96)
 settings.occupancy.steps = 20
