@@ -191,7 +191,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     if len(points) < 4:
         raise NoSurfaceError(f"only {len(points)} distinct point(s) are left after removing "
                              "outliers and duplicates; at least 4 are needed.")
-    check_not_flat(points)
+    check_not_flat(points if cleaned.inliers is None else points[cleaned.inliers])
     t0 = time.perf_counter()
     if method.needs_normals and normals is not None and settings.normals in ("given", "repair"):
         progress.update("normals", 0.0)

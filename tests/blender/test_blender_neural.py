@@ -68,6 +68,7 @@ def test_cancel_after_the_first_epoch_leaves_the_scene_unchanged(bpy_clean):
     while "epoch 2" not in task.job.progress.snapshot()[1].detail and time.time() < deadline:
         assert task.poll() == background.RUNNING
         time.sleep(0.05)
+    assert "epoch 2" in task.job.progress.snapshot()[1].detail  # training, not before or after
     t0 = time.time()
     assert task.cancel()
     assert time.time() - t0 < 1.5

@@ -202,13 +202,19 @@ def test_one_far_point_is_dropped_and_counted(shared_data, tmp_path, far):
                                  core.ReconstructionSettings(resolution=64)).mesh
     # the same mesh (to marching cubes' float32 arithmetic)
     assert symmetric_distance(core.read_mesh(out).vertices, reference.vertices) < 1e-7
-    # kept on request: the mesh is the user's choice, the warning says what it costs
+    # kept on request: the mesh is the user's choice, the warning says what it costs (the
+    # flatness check looks past the kept point: it made the bunny "lie in one plane"); a point
+    # so far that distances overflow is refused, naming the cure (it was an IndexError)
+    out.unlink()
     proc = run("reconstruct", src, "--method", "tangent", "--resolution", 64, "--out", out,
                "--no-remove-outliers", "-q")
-    if proc.returncode == 0:
+    if far == 1e7:
+        assert proc.returncode == 0, proc.stderr
         assert "warning: the bounding box is dominated by 1 point" in proc.stderr
+        assert out.exists()
     else:
-        one_line_error(proc)
+        assert "too far for distances across it" in one_line_error(proc)
+        assert "--remove-outliers" in proc.stderr and not out.exists()
 
 
 def test_a_detached_cluster_is_dropped(shared_data):

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import NoSurfaceError
 from .neighbors import BLOCK, knn, query
 
 #: neighbours per point for the outlier statistics and the duplicate search
@@ -44,6 +45,9 @@ DETACHED_FRACTION = 0.05
 BOX_MARGIN = 0.1
 #: a bounding box this many times the size it has without the detected outliers is "dominated"
 DOMINATED = 2.0
+#: a box wider than this cannot be measured: squared distances across it overflow float64
+#: (1e308), and the neighbour searches then return no neighbour at all
+MEASURABLE = 1e150
 
 
 @dataclass
@@ -58,6 +62,10 @@ class Cleaned:
     #: the ones that query was made on (nothing dropped after it); None otherwise. Poisson's
     #: area weights are exactly this (K is theirs), so a 1 M-point job skips a second query.
     mean_neighbour_distance: np.ndarray | None = None
+    #: (N,) bool, where outlier removal was off and found far points that it kept: the other
+    #: points, which say whether the cloud is flat (one far point makes any cloud look like a
+    #: line to a whole-cloud SVD); None when every point is an inlier
+    inliers: np.ndarray | None = None
 
     def world(self, local: np.ndarray) -> np.ndarray:
         return np.asarray(local, dtype=np.float64) + self.origin
@@ -297,11 +305,13 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
     if progress is not None:
         progress.check()
     drop = sor | detached
+    inliers = None
     if drop.any():
         keep = ~drop
         full = _diagonal(local)
         kept = _diagonal(local[keep]) if keep.sum() >= 2 else 0.0
         if not remove_outliers:
+            inliers = keep
             if kept > 0 and full > DOMINATED * kept:
                 report["warning"] = (
                     f"the bounding box is dominated by {int(drop.sum()):,} point(s) far from "
@@ -319,13 +329,22 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
                 report["box_shrunk_by"] = full / kept
     else:
         report.update(outliers=0, detached=0)
+    full = _diagonal(local)
+    if not np.isfinite(full) or full > MEASURABLE:
+        size = f"{full:.3g}" if np.isfinite(full) else "beyond 1e308"
+        far = (f"; {int(drop.sum()):,} far point(s) were kept: turn Outlier Removal on "
+               "(--remove-outliers) or delete them" if drop.any() and not remove_outliers
+               else "; remove the far points or split the cloud")
+        raise NoSurfaceError(f"the points span {size} (the bounding box's diagonal), too far "
+                             "for distances across it to be computed in double precision"
+                             f"{far}.")
     lo, hi = local.min(axis=0), local.max(axis=0)
     centre = 0.5 * (lo + hi)
     report.update(points=len(local), typical_spacing=typical)
     mean_d = None
     if d is not None and len(d) == len(local) and d.shape[1] == K and np.isfinite(d).all():
         mean_d = d.mean(axis=1)
-    return Cleaned(local - centre, normals, base + centre, report, mean_d)
+    return Cleaned(local - centre, normals, base + centre, report, mean_d, inliers)
 
 
 def _diagonal(points: np.ndarray) -> float:

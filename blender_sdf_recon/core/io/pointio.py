@@ -691,6 +691,15 @@ def _parse_ply_header(p: Path, fh, size: int) -> _PlyHeader:
     return _PlyHeader(fmt, elements, body_start, number)
 
 
+def _min_record_bytes(el: _PlyElement, fmt: str) -> int:
+    """The fewest bytes one record of ``el`` can take: in binary every fixed property's size
+    and each list's count; in ASCII one character per value and a separator or newline after
+    it (an empty list is still its count, "0")."""
+    if fmt == "ascii":
+        return 2 * len(el.properties)
+    return sum(np.dtype(t[1] if isinstance(t, tuple) else t).itemsize for _, t in el.properties)
+
+
 def _fixed_dtype(el: _PlyElement, endian: str) -> np.dtype:
     return np.dtype([(name, endian + t) for name, t in el.properties])
 
@@ -731,6 +740,7 @@ class _PlyReader:
                     cols, pos = self._binary(fh, el, pos, header.format, keep)
                 if keep is not None:
                     out[el.name] = cols
+            self._check_the_rest_fits(header, last, pos)
             if last == len(header.elements) - 1 and pos < self.size:
                 fh.seek(pos)
                 extra = fh.read(min(self.size - pos, 1 << 16))
@@ -741,6 +751,20 @@ class _PlyReader:
                                          f"{header.elements[-1].count:,}).",
                                          line=header.elements[-1].line)
         return out
+
+    def _check_the_rest_fits(self, header: _PlyHeader, last: int, pos: int) -> None:
+        """The elements after the last one read are passed over, but their counts must still
+        fit the bytes that follow: a header that declares 10^12 faces after 4 vertices, with one
+        face line present, is a wrong or truncated file, not 4 points."""
+        left = self.size - pos
+        need = 0
+        for el in header.elements[last + 1:]:
+            per = _min_record_bytes(el, header.format)
+            need += el.count * per
+            if need > left + (1 if header.format == "ascii" else 0):  # a last line without \n
+                most = max(0, left - (need - el.count * per)) // max(per, 1)
+                raise _too_many(self.p, el, most, f"each record needs at least {per} bytes, "
+                                f"{left:,} bytes follow the elements before it")
 
     # -- binary ------------------------------------------------------------------------------
     def _binary(self, fh, el: _PlyElement, pos: int, fmt: str, keep):

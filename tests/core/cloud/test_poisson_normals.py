@@ -57,10 +57,13 @@ def test_poisson_on_the_bunny_beats_the_open3d_figures(shared_data):
     r = poisson_mesh(cloud.points, cloud.normals)
     m1 = M.evaluate(r.mesh, gt, samples=50_000, emd_samples=0)
     m05 = M.evaluate(r.mesh, gt, samples=50_000, emd_samples=0, tau_rel=0.005)
-    # Open3D screened Poisson (depth 8), as measured in the issue: 0.23 %, 0.956, 0.91
-    assert m1["chamfer_l1_rel"] <= 0.0023
-    assert m1["normal_consistency"] >= 0.956
-    assert m05["fscore"] >= 0.91
+    # Open3D screened Poisson (depth 8), as measured when the method landed: 0.23 %, 0.956,
+    # 0.91. The bound is what this code measures (0.1106 %, 0.9762, 0.9872 at resolution 128,
+    # seeded sampling), with a small margin, so a regression well short of the Open3D figures
+    # already fails
+    assert m1["chamfer_l1_rel"] <= 0.00125
+    assert m1["normal_consistency"] >= 0.972
+    assert m05["fscore"] >= 0.98
 
 
 def test_trimming_removes_the_invented_cap_of_an_open_cloud():

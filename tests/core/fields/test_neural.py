@@ -248,6 +248,7 @@ def test_cancel_stops_training_promptly(sphere_cloud):
     deadline = time.time() + 120
     while "epoch 2" not in job.progress.snapshot()[1].detail and time.time() < deadline:
         time.sleep(0.05)
+    assert "epoch 2" in job.progress.snapshot()[1].detail  # training, not before or after it
     t0 = time.time()
     assert job.cancel(timeout=5.0)
     assert time.time() - t0 < 1.5
@@ -287,6 +288,19 @@ def test_cli_neural_save_load_and_remesh(shared_data, tmp_path):
 
 def test_fast_is_the_default_everywhere():
     assert S.NeuralSettings() == S.neural_preset("fast")
+    # the fast preset is the field defaults by construction, so check the values docs/methods.md
+    # says it has: a 4x128 MLP (five linear layers with the output), x sigmoid(30x) started as a
+    # sphere SDF, no weight norm or dropout, half the samples within 0.01, tangent-plane targets
+    # away from the surface, 10 % free-space samples, every point trains, batches of 512, one
+    # cycle over 2,400 steps, float32
+    fast = S.neural_preset("fast")
+    assert (fast.hidden_dim, fast.num_layers, fast.skip_layer) == (128, 5, 0)
+    assert fast.activation == "ssilu30" and fast.geometric_init and not fast.output_tanh
+    assert not fast.weight_norm and fast.dropout == 0.0
+    assert (fast.near_fraction, fast.near_noise_std, fast.target) == (0.5, 0.01, "mixed")
+    assert fast.space_samples == 0.1 and fast.val_fraction == 0.0
+    assert (fast.batch_size, fast.lr_schedule, fast.max_steps) == (512, "onecycle", 2400)
+    assert fast.precision == "fp32"
     assert core.ReconstructionSettings().neural.preset == "fast"
     ref = S.neural_preset("reference")
     assert ref.hidden_dim == 512 and ref.epochs == 100 and ref.lr == 1e-4  # unchanged

@@ -160,6 +160,7 @@ def test_cancel_stops_the_sparse_solve_within_a_second(phase):
     deadline = time.perf_counter() + 120
     while phase not in progress.snapshot()[1].detail and time.perf_counter() < deadline:
         time.sleep(0.01)
+    assert phase in progress.snapshot()[1].detail  # the cancel lands in the phase named
     t0 = time.perf_counter()
     progress.cancel()
     worker.join(30)
@@ -277,6 +278,7 @@ def test_cancel_stops_the_block_meshing_within_a_second():
     deadline = time.perf_counter() + 60
     while "block" not in progress.snapshot()[1].detail and time.perf_counter() < deadline:
         time.sleep(0.005)
+    assert "block" in progress.snapshot()[1].detail  # meshing the blocks, not yet done
     t0 = time.perf_counter()
     progress.cancel()
     worker.join(30)

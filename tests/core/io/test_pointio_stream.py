@@ -346,3 +346,32 @@ def test_reading_a_million_points_peaks_below_twice_the_arrays(tmp_path, suffix)
     # 2x the arrays is the bound; the reader's own constant (a chunk, its parse) is a few MB
     assert got["peak"] <= 2 * got["arrays"] + (8 << 20), got
     assert got["peak"] <= 1.25 * got["arrays"] + (8 << 20), got  # what it achieves
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+def test_elements_after_the_vertices_must_fit_the_bytes_left(tmp_path, fmt):
+    """The faces are passed over, not read, but a header that declares 10^12 of them after 4
+    vertices, with one face present, is a wrong or truncated file: it was read as 4 points and
+    meshed with exit 0 (issue 33). The true count, or one the bytes could hold, still reads."""
+    header = ("ply\nformat {fmt} 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+              "property float z\nproperty float nx\nproperty float ny\nproperty float nz\n"
+              "element face {n}\nproperty list uchar int vertex_indices\nend_header\n")
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+    normals = np.tile(np.float32([0, 0, 1]), (4, 1))
+    if fmt == "ascii":
+        body = "".join(" ".join(f"{v:g}" for v in (*p, *q)) + "\n"
+                       for p, q in zip(points, normals, strict=True)).encode() + b"3 0 1 2\n"
+    else:
+        body = np.hstack([points, normals]).astype("<f4").tobytes() + \
+            bytes([3]) + np.array([0, 1, 2], "<i4").tobytes()
+    for n, ok in [(1, True), (10**12, False), (2, True)]:
+        path = tmp_path / f"{fmt}-{n}.ply"
+        path.write_bytes(header.format(fmt=fmt, n=n).encode() + body)
+        if ok:
+            assert len(core.read_points(path).points) == 4
+            continue
+        with pytest.raises(InputFileError) as err:
+            core.read_points(path)
+        text = str(err.value)
+        assert f"says {n:,} 'face' records" in text and "line 10" in text
+        assert "count is wrong or the file is truncated" in text

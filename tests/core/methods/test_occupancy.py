@@ -47,6 +47,17 @@ def test_registered_after_neural_with_options_of_its_own():
     methods._check_options(method)  # no clash with any other method's options
     # the fast preset is every field a preset sets, at its default
     assert occ.occupancy_preset("fast") == occ.OccupancySettings()
+    # ...which makes the line above true by construction: check the values the sweep chose
+    # (bench/occupancy_bench.py) and docs/methods.md describes: IM-NET's halving widths from 128
+    # to 64 over 4 hidden layers with skip connections, the Neural method's samples (half near,
+    # tangent-plane labels away from the surface), 30 % free-space samples, far samples weighing
+    # 0.5, Adam at 1e-2 over 6,000 one-cycle steps of 512, pieces far from the points dropped
+    fast = occ.occupancy_preset("fast")
+    assert (fast.width, fast.num_layers, fast.min_width, fast.skip) == (128, 4, 64, True)
+    assert (fast.target, fast.samples_per_point, fast.noise_std) == ("mixed", 100, 0.05)
+    assert (fast.near_fraction, fast.near_noise_std) == (0.5, 0.01)
+    assert (fast.space_samples, fast.far_weight) == (0.3, 0.5)
+    assert (fast.lr, fast.batch_size, fast.steps, fast.drop_far) == (1e-2, 512, 6000, True)
 
 
 def _sphere_samples(oc, box=None):

@@ -399,7 +399,7 @@ def test_interpolation_endpoints_are_the_codes(space):
 # cancel
 
 
-def _cancel_after_start(target):
+def _cancel_after_start(target, phase):
     progress = Progress()
     outcome = {}
 
@@ -416,6 +416,9 @@ def _cancel_after_start(target):
     deadline = time.monotonic() + 30
     while progress.snapshot()[1].fraction <= 0 and time.monotonic() < deadline:
         time.sleep(0.01)
+    # the cancel lands in the phase the test names, after its first step
+    stage = progress.snapshot()[1]
+    assert stage.phase == phase and stage.fraction > 0, (stage.phase, stage.fraction)
     asked = time.monotonic()
     progress.cancel()
     thread.join(10)
@@ -425,14 +428,15 @@ def _cancel_after_start(target):
 
 def test_cancel_stops_training_within_a_second(collection):
     ds = tiny(epochs=100000, hidden_dim=128, samples_per_shape=4096, chunk_samples=4096)
-    result, waited = _cancel_after_start(lambda p: A.train_space(*collection, ds, p))
+    result, waited = _cancel_after_start(lambda p: A.train_space(*collection, ds, p), "training")
     assert result == "cancelled" and waited < 1.0
 
 
 def test_cancel_stops_fitting_within_a_second(space):
     points, normals = surface_points(SDFS["torus"], 300, seed=8)
     result, waited = _cancel_after_start(
-        lambda p: A.fit_code(space, points, normals, iterations=10**6, progress=p))
+        lambda p: A.fit_code(space, points, normals, iterations=10**6, progress=p),
+        "fitting")
     assert result == "cancelled" and waited < 1.0
 
 
