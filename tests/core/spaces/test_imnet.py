@@ -244,11 +244,11 @@ def test_gaussian_baseline_matches_the_features_moments(space):
 def test_cancel_stops_auto_encoder_and_gan_within_a_second(data, space):
     vox, names = data
     result, waited = _cancel_after_start(
-        lambda p: imnet.train_space(vox, names, tiny(epochs=100000), p))
+        lambda p: imnet.train_space(vox, names, tiny(epochs=100000), p), "training")
     assert result == "cancelled" and waited < 1.0
     result, waited = _cancel_after_start(
         lambda p: imnet.train_gan(space, imnet.gan_preset("fast", iterations=10 ** 6,
-                                                          width=64), p))
+                                                          width=64), p), "training")
     assert result == "cancelled" and waited < 1.0
 
 

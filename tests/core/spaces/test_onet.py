@@ -212,7 +212,7 @@ def test_onet_reconstructs_its_training_shapes_far_better_than_chance(data, spac
 
 def test_cancel_stops_training_within_a_second(data):
     result, waited = _cancel_after_start(
-        lambda p: onet.train_space(*data, tiny(epochs=100000), p))
+        lambda p: onet.train_space(*data, tiny(epochs=100000), p), "training")
     assert result == "cancelled" and waited < 1.0
 
 

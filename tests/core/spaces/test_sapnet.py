@@ -222,7 +222,8 @@ def test_cancel_stops_training_within_a_second(coll):
     s = tiny(epochs=100000)
     targets = sapnet.target_grids(coll, coll.train, s)
     result, waited = _cancel_after_start(
-        lambda p: sapnet.train_space(coll, coll.train, s, progress=p, targets=targets))
+        lambda p: sapnet.train_space(coll, coll.train, s, progress=p, targets=targets),
+        "training")
     assert result == "cancelled" and waited < 1.0
 
 
