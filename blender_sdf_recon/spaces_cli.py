@@ -48,8 +48,8 @@ def cmd_collection_generate(ns) -> int:
     t0 = time.perf_counter()
     coll = collection.generate(ns.family, ns.count, ns.seed, ns.out,
                                test_fraction=ns.test_fraction, progress=_progress(ns),
-                               overwrite=ns.overwrite, **({"resolution": ns.resolution}
-                                                          if ns.resolution else {}))
+                               overwrite=ns.overwrite, val_fraction=ns.val_fraction,
+                               **({"resolution": ns.resolution} if ns.resolution else {}))
     return _print_collection(ns, coll, time.perf_counter() - t0)
 
 
@@ -58,19 +58,20 @@ def cmd_collection_import(ns) -> int:
     t0 = time.perf_counter()
     coll = collection.import_folder(ns.source, ns.out, test_fraction=ns.test_fraction,
                                     seed=ns.seed, progress=_progress(ns),
-                                    overwrite=ns.overwrite)
+                                    overwrite=ns.overwrite, val_fraction=ns.val_fraction)
     return _print_collection(ns, coll, time.perf_counter() - t0)
 
 
 def _print_collection(ns, coll, seconds: float) -> int:
     summary = {"out": str(ns.out), "shapes": len(coll), "train": len(coll.train),
-               "test": len(coll.test), "source": coll.source, "family": coll.family,
-               "seconds": round(seconds, 3)}
+               "test": len(coll.test), "val": len(coll.val), "source": coll.source,
+               "family": coll.family, "seconds": round(seconds, 3)}
     if ns.json:
         print(json.dumps(summary))
     else:
-        print(f"{ns.out}: {len(coll)} shapes ({len(coll.train)} train, {len(coll.test)} test) "
-              f"in {seconds:.1f} s")
+        val = f", {len(coll.val)} validation" if coll.val else ""
+        print(f"{ns.out}: {len(coll)} shapes ({len(coll.train)} train, {len(coll.test)} "
+              f"test{val}) in {seconds:.1f} s")
     return 0
 
 
@@ -455,6 +456,9 @@ def add_parsers(sub) -> None:
         p.add_argument("--out", "-o", required=True, help="the collection folder to write")
         p.add_argument("--test-fraction", type=float, default=0.2,
                        help="share of shapes held out for testing (default: 0.2)")
+        p.add_argument("--val-fraction", type=float, default=0.0,
+                       help="share of shapes held out for validation: for choosing settings, "
+                            "neither trained on nor tested (default: 0)")
         p.add_argument("--overwrite", action="store_true", help="replace a collection there")
         p.add_argument("--json", action="store_true", help="print a JSON summary")
         p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")

@@ -186,3 +186,17 @@ def test_the_readme_demo_is_quiet(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert not _error_lines(proc.stderr), _error_lines(proc.stderr)
     assert (tmp_path / "demo" / "comparison.md").is_file()
+
+
+def test_collection_generate_takes_a_validation_fraction(tmp_path, capsys):
+    from blender_sdf_recon import cli as cli_mod
+
+    code = cli_mod.main(["collection", "generate", "--family", "table", "--count", "10",
+                         "--resolution", "24", "--val-fraction", "0.2", "--out",
+                         str(tmp_path / "t"), "--json", "-q"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0 and (summary["train"], summary["test"], summary["val"]) == (6, 2, 2)
+    code = cli_mod.main(["collection", "generate", "--family", "table", "--count", "10",
+                         "--test-fraction", "0.5", "--val-fraction", "0.5", "--out",
+                         str(tmp_path / "u"), "-q"])
+    assert code == 1 and "leave shapes to train on" in capsys.readouterr().err

@@ -25,10 +25,12 @@ The manifest (JSON, ``"version": 1``)::
      "source": "family" | "import",
      "family": "sofa" | null,          # the family of generated shapes
      "seed": 0,                        # the seed of the shapes (generated) and of the split
-     "test_fraction": 0.2, "unit_radius": 0.97,
+     "test_fraction": 0.2, "val_fraction": 0.0, "unit_radius": 0.97,
      "resolution": 128,                # generated: the marching-cubes resolution asked for
      "source_folder": "/abs/path",     # imported: the folder the meshes came from
-     "names": [...], "train": [...], "test": [...],   # train and test partition names
+     "names": [...], "train": [...], "test": [...],   # train, test and val partition names
+     "val": [...],                     # validation: for choosing settings, never trained on
+                                       # and never reported (absent in older manifests: none)
      "shapes": {"<name>": {
          "file": "<name>.ply", "faces": 31000, "vertices": 15502, "sha256": "<hex>",
          "watertight": true,           # closed, manifold edges, consistently oriented
@@ -516,6 +518,12 @@ class Collection:
         return list(self.manifest["test"])
 
     @property
+    def val(self) -> list[str]:
+        """The validation shapes: not trained on, not in the test split; a bench chooses its
+        settings on these so that the numbers it reports on ``test`` never saw the choice."""
+        return list(self.manifest.get("val", []))
+
+    @property
     def source(self) -> str:
         return self.manifest["source"]
 
@@ -637,22 +645,38 @@ def _check_count(count, what: str, most: int) -> int:
     return int(count)
 
 
-def _check_fraction(fraction) -> float:
+def _check_fraction(fraction, what: str = "test") -> float:
     if isinstance(fraction, bool) or not isinstance(fraction, int | float | np.floating) or \
             not 0.0 <= float(fraction) < 1.0:
-        raise SDFReconError(f"the test fraction must be a number from 0 up to (not including) "
-                            f"1, not {fraction!r}.")
+        raise SDFReconError(f"the {what} fraction must be a number from 0 up to (not "
+                            f"including) 1, not {fraction!r}.")
     return float(fraction)
 
 
-def _split(names: list[str], fraction: float, seed: int) -> tuple[list[str], list[str]]:
-    """A fixed split: ``round(fraction * len)`` test shapes drawn by the seed, at least one
-    training shape; both lists in the order of ``names``."""
+def _check_fractions(test_fraction, val_fraction) -> tuple[float, float]:
+    test, val = _check_fraction(test_fraction), _check_fraction(val_fraction, "validation")
+    if test + val >= 1.0:
+        raise SDFReconError(f"the test and validation fractions ({test:g} + {val:g}) must leave "
+                            "shapes to train on (their sum below 1).")
+    return test, val
+
+
+def _split(names: list[str], fraction: float, seed: int,
+           val_fraction: float = 0.0) -> tuple[list[str], list[str], list[str]]:
+    """A fixed split (train, test, val): ``round(fraction * len)`` test shapes drawn by the
+    seed, then ``round(val_fraction * len)`` validation shapes drawn from the rest by a stream
+    of their own (so the test split is the same with or without a validation split), at least
+    one training shape; each list in the order of ``names``."""
     n_test = min(int(round(fraction * len(names))), len(names) - 1)
     rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(b"split")]))
     test = set(rng.permutation(len(names))[:n_test].tolist())
-    return ([m for i, m in enumerate(names) if i not in test],
-            [m for i, m in enumerate(names) if i in test])
+    rest = [i for i in range(len(names)) if i not in test]
+    n_val = min(int(round(val_fraction * len(names))), len(rest) - 1)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(b"validation")]))
+    val = {rest[j] for j in rng.permutation(len(rest))[:n_val].tolist()}
+    return ([m for i, m in enumerate(names) if i not in test and i not in val],
+            [m for i, m in enumerate(names) if i in test],
+            [m for i, m in enumerate(names) if i in val])
 
 
 #: the folders a collection's own caches live in (made by samples() and by training the ONet,
@@ -806,22 +830,23 @@ def shape_seed(seed: int, index: int) -> int:
 
 def generate(family: str, count: int, seed: int, out, test_fraction: float = 0.2,
              progress=None, resolution: int = DEFAULT_RESOLUTION,
-             overwrite: bool = False) -> Collection:
+             overwrite: bool = False, val_fraction: float = 0.0) -> Collection:
     """A collection of ``count`` shapes of ``family`` in folder ``out``, named
     ``<family>_0000`` and up, shape ``i`` made by :func:`~.families.make` with
     :func:`shape_seed` ``(seed, i)``; ``round(test_fraction * count)`` of them (drawn by
-    ``seed``) form the test split. The collection is built in a hidden folder beside ``out``
+    ``seed``) form the test split and ``round(val_fraction * count)`` the validation split
+    (:func:`_split`). The collection is built in a hidden folder beside ``out``
     and swapped in only when complete (``overwrite``: replacing the collection there), with
     ``out`` locked against other writers meanwhile: a generation that fails or is cancelled
     (Ctrl-C, SIGTERM) leaves whatever was at ``out`` untouched."""
     family = check_family(family)
     count = _check_count(count, "number of shapes", MAX_SHAPES)
     seed = check_seed(seed)
-    fraction = _check_fraction(test_fraction)
+    fraction, val_fraction = _check_fractions(test_fraction, val_fraction)
     resolution = check_resolution(resolution)
     progress = ensure(progress)
     names = [f"{family}_{i:0{_name_width(count)}d}" for i in range(count)]
-    train, test = _split(names, fraction, seed)
+    train, test, val = _split(names, fraction, seed, val_fraction)
     shapes: dict[str, dict] = {}
     with _building(out, overwrite) as build:
         for i, name in enumerate(names):
@@ -837,8 +862,9 @@ def generate(family: str, count: int, seed: int, out, test_fraction: float = 0.2
                             "params": params}
         manifest = {"format": FORMAT, "version": FORMAT_VERSION, "source": "family",
                     "family": family, "seed": seed, "test_fraction": fraction,
-                    "unit_radius": UNIT_RADIUS, "resolution": resolution, "names": names,
-                    "train": train, "test": test, "shapes": shapes}
+                    "val_fraction": val_fraction, "unit_radius": UNIT_RADIUS,
+                    "resolution": resolution, "names": names, "train": train, "test": test,
+                    "val": val, "shapes": shapes}
         _write_json(build / MANIFEST, manifest)
     progress.update("generating", 1.0, f"{count} shapes")
     return Collection(Path(out), manifest)
@@ -987,16 +1013,17 @@ def _import_name(stem: str, taken: set[str]) -> str:
 
 
 def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=None,
-                  overwrite: bool = False) -> Collection:
+                  overwrite: bool = False, val_fraction: float = 0.0) -> Collection:
     """A collection of the meshes (.ply, .obj, .stl, .off) directly inside folder ``src``,
     written to ``out``. Each mesh is cleaned (bit-identical vertices merged, zero-area faces
     dropped), normalised to the unit sphere (its ``centre`` and ``scale`` recorded), closed
     components turned outwards, and checked: a mesh that is empty, degenerate, flat, too big,
     or so open or inconsistently oriented that the winding number cannot tell inside from
     outside is refused with an error naming it. Names come from the file names; ``seed``
-    draws the split. Files whose names begin with a dot (macOS's ``._chair.ply``, hidden files)
-    are skipped. Like :func:`generate`, the collection is swapped in only when complete: a
-    failed or interrupted import leaves whatever was at ``out`` untouched."""
+    draws the split (test and validation fractions as in :func:`generate`). Files whose names
+    begin with a dot (macOS's ``._chair.ply``, hidden files) are skipped. Like
+    :func:`generate`, the collection is swapped in only when complete: a failed or interrupted
+    import leaves whatever was at ``out`` untouched."""
     src = Path(src)
     if not src.is_dir():
         raise SDFReconError(f"the folder to import, {src}, does not exist or is not a folder.")
@@ -1007,7 +1034,7 @@ def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=
     if len(files) > MAX_SHAPES:
         raise ResourceError(f"the folder {src} holds {len(files)} meshes, more than the "
                             f"{MAX_SHAPES} a collection may have.")
-    fraction = _check_fraction(test_fraction)
+    fraction, val_fraction = _check_fractions(test_fraction, val_fraction)
     seed = check_seed(seed)
     progress = ensure(progress)
     if Path(out).resolve() == src.resolve():
@@ -1026,11 +1053,12 @@ def import_folder(src, out, test_fraction: float = 0.2, seed: int = 0, progress=
             record.update(file=target.name, sha256=_sha256(target))
             names.append(name)
             shapes[name] = record
-        train, test = _split(names, fraction, seed)
+        train, test, val = _split(names, fraction, seed, val_fraction)
         manifest = {"format": FORMAT, "version": FORMAT_VERSION, "source": "import",
                     "family": None, "seed": seed, "test_fraction": fraction,
-                    "unit_radius": UNIT_RADIUS, "source_folder": str(src.resolve()),
-                    "names": names, "train": train, "test": test, "shapes": shapes}
+                    "val_fraction": val_fraction, "unit_radius": UNIT_RADIUS,
+                    "source_folder": str(src.resolve()), "names": names, "train": train,
+                    "test": test, "val": val, "shapes": shapes}
         _write_json(build / MANIFEST, manifest)
     progress.update("importing", 1.0, f"{len(names)} shapes")
     return Collection(Path(out), manifest)
@@ -1068,11 +1096,12 @@ def _validate(path: Path, data) -> dict:
             raise _bad(path, f"the shape name {str(name)[:40]!r} is not a plain file name")
     if len({n.casefold() for n in names}) != len(names):
         raise _bad(path, "a shape name appears twice")
-    train, test = data.get("train"), data.get("test")
+    train, test, val = data.get("train"), data.get("test"), data.get("val", [])
     if not isinstance(train, list) or not isinstance(test, list) or \
-            not all(isinstance(n, str) for n in train + test) or \
-            sorted(train + test) != sorted(names):
-        raise _bad(path, "'train' and 'test' do not divide 'names' between them")
+            not isinstance(val, list) or \
+            not all(isinstance(n, str) for n in train + test + val) or \
+            sorted(train + test + val) != sorted(names):
+        raise _bad(path, "'train', 'test' and 'val' do not divide 'names' between them")
     shapes = data.get("shapes")
     if not isinstance(shapes, dict) or set(shapes) != set(names):
         raise _bad(path, "'shapes' does not hold one entry per name")

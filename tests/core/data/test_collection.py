@@ -324,6 +324,52 @@ def test_generate_is_fixed_by_the_seed(tmp_path, sofas):
     assert len(split[1]) == 2 and split[1] != split[2]
 
 
+def test_a_validation_split_is_drawn_from_the_training_shapes_only():
+    """Benches choose settings on ``val`` and report on ``test``: the three are disjoint, the
+    test split is the same with or without a validation split, and the draw is seeded."""
+    names = [f"s{i:02d}" for i in range(40)]
+    train0, test0, val0 = C._split(names, 0.2, seed=5)
+    assert val0 == [] and len(test0) == 8
+    train, test, val = C._split(names, 0.2, seed=5, val_fraction=0.1)
+    assert test == test0 and len(val) == 4 and len(train) == 28
+    assert not set(val) & set(test) and sorted(train + test + val) == names
+    assert C._split(names, 0.2, 5, 0.1) == (train, test, val)
+    assert C._split(names, 0.2, 6, 0.1)[2] != val
+    # at least one shape is left to train on
+    train, test, val = C._split(names[:3], 0.34, seed=1, val_fraction=0.6)
+    assert len(train) >= 1 and len(test) == 1
+    with pytest.raises(SDFReconError, match="leave shapes to train on"):
+        C._check_fractions(0.5, 0.5)
+    with pytest.raises(SDFReconError, match="validation fraction"):
+        C._check_fractions(0.2, -0.1)
+
+
+def test_generate_and_import_write_the_validation_split(tmp_path):
+    col = C.generate("table", 10, 1, tmp_path / "t", resolution=24, val_fraction=0.2)
+    loaded = C.load(tmp_path / "t")
+    assert len(loaded.val) == 2 and len(loaded.test) == 2 and len(loaded.train) == 6
+    assert loaded.val == col.val and loaded.manifest["val_fraction"] == 0.2
+    plain = C.generate("table", 10, 1, tmp_path / "p", resolution=24)
+    assert plain.test == loaded.test and plain.val == []
+    # a manifest from before validation splits (no "val") loads with none
+    manifest = json.loads((tmp_path / "p" / "collection.json").read_text())
+    del manifest["val"], manifest["val_fraction"]
+    (tmp_path / "p" / "collection.json").write_text(json.dumps(manifest))
+    assert C.load(tmp_path / "p").val == []
+    # one that names a shape in two splits is damaged
+    manifest = json.loads((tmp_path / "t" / "collection.json").read_text())
+    manifest["val"].append(manifest["test"][0])
+    (tmp_path / "t" / "collection.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputFileError, match="'train', 'test' and 'val' do not divide"):
+        C.load(tmp_path / "t")
+    src = tmp_path / "src"
+    src.mkdir()
+    for i in range(5):
+        write_mesh(src / f"m{i}.ply", plain.mesh(plain.names[i]))
+    imported = C.import_folder(src, tmp_path / "imp", test_fraction=0.2, val_fraction=0.2)
+    assert len(imported.val) == 1 and len(imported.test) == 1 and len(imported.train) == 3
+
+
 def test_generate_refuses_a_busy_folder_and_overwrites_its_own(tmp_path):
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "notes.txt").write_text("mine")
