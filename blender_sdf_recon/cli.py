@@ -307,6 +307,9 @@ def demo_references(inputs: list[Path]):
         if stem in shapes.SHAPES:
             refs.append(shapes.reference_mesh(stem, resolution=256))
             labels.append("exact shape")
+        elif stem in shapes.OPEN:
+            refs.append(shapes.open_reference_mesh(stem, resolution=256))
+            labels.append("exact shape (open)")
         else:
             refs.append(None)
             labels.append("")

@@ -35,9 +35,10 @@ def generate(out: Path = HERE) -> list[Path]:
         path = out / f"{name}.pts"
         write_points_text(path, np.round(pts, 6), np.round(normals, 6))
         written.append(path)
-    # an open surface: the upper half of a sphere
-    pts, normals = shapes.sample("sphere", 3000, seed=14)
-    keep = pts[:, 2] > 0
+    # an open surface: the upper half of a sphere (shapes.OPEN, which cuts its reference too)
+    shape, part = shapes.OPEN["hemisphere_open"]
+    pts, normals = shapes.sample(shape, 3000, seed=14)
+    keep = part(pts)
     path = out / "hemisphere_open.pts"
     write_points_text(path, np.round(pts[keep], 6), np.round(normals[keep], 6))
     written.append(path)

@@ -74,6 +74,11 @@ SHAPES: dict[str, Callable[[], SDF]] = {
 }
 #: a box that surely contains each shape
 BOUNDS = {"sphere": 1.1, "torus": 1.0, "rounded_box": 0.9, "thin_figure": 1.1}
+#: open surfaces, each a part of a closed shape: (shape, which of its points belong), as
+#: data/generate.py samples them and as their references are cut (open_reference_mesh)
+OPEN: dict[str, tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
+    "hemisphere_open": ("sphere", lambda p: p[:, 2] > 0),
+}
 
 
 def gradient(f: SDF, p: np.ndarray, h: float = 1e-5) -> np.ndarray:
@@ -113,6 +118,19 @@ def sample(name_or_sdf, count: int, seed: int = 0, bound: float | None = None,
     if noise:
         pts = pts + np.random.default_rng(seed + 1).normal(scale=noise, size=pts.shape)
     return pts, normals
+
+
+def open_reference_mesh(name: str, resolution: int = 256):
+    """The reference of an open surface of ``OPEN``: the faces of its closed shape's reference
+    whose centres belong to it (a closed reconstruction of it is then charged for the surface
+    it invents across the opening)."""
+    from ..meshing.mesh import Mesh
+
+    shape, keep = OPEN[name]
+    closed = reference_mesh(shape, resolution)
+    faces = closed.faces[keep(closed.triangles().mean(axis=1))]
+    used, inverse = np.unique(faces, return_inverse=True)
+    return Mesh(closed.vertices[used], inverse.reshape(-1, 3))
 
 
 def reference_mesh(name_or_sdf, resolution: int = 256, bound: float | None = None):
