@@ -68,12 +68,93 @@ def table(headers: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-def update_doc(section: str, markdown: str) -> None:
-    """Replace the text between ``<!-- bench:section -->`` markers in docs/benchmarks.md."""
+#: the result records of the doc sections: bench/results/<section>.json
+RESULTS = ROOT / "bench" / "results"
+
+
+def code_hash() -> str:
+    """sha256 (16 hex digits) of the package's and the benches' Python sources: a result record
+    made by other code than this is not this code's result."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    # bench/docs.py only copies numbers around: it changes no measurement
+    files = sorted([*(ROOT / "blender_sdf_recon").rglob("*.py"),
+                    *(p for p in (ROOT / "bench").glob("*.py") if p.name != "docs.py")])
+    for path in files:
+        digest.update(path.relative_to(ROOT).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+#: the code as this process found it when it started (a record made by a long run names the
+#: code that ran, not what the files hold when it ends)
+CODE_AT_START = None
+
+
+def file_hash(path) -> str:
+    """sha256 (16 hex digits) of one input file."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def parse_tables(markdown: str) -> list[dict]:
+    """The pipe tables of ``markdown``: [{"headers": [...], "rows": [[cell text, ...], ...]}],
+    cells exactly as printed (what a citation in the docs is compared with)."""
+    tables, lines = [], markdown.splitlines()
+    i = 0
+    while i + 1 < len(lines):
+        head, rule = lines[i].strip(), lines[i + 1].strip()
+        if head.startswith("|") and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", rule):
+            cells = lambda line: [c.strip() for c in line.strip().strip("|").split("|")]  # noqa: E731
+            rows, j = [], i + 2
+            while j < len(lines) and lines[j].strip().startswith("|"):
+                rows.append(cells(lines[j]))
+                j += 1
+            tables.append({"headers": cells(head), "rows": rows})
+            i = j
+        else:
+            i += 1
+    return tables
+
+
+def _script_name() -> str:
+    script = Path(sys.argv[0]).resolve()
+    return script.relative_to(ROOT).as_posix() if script.is_relative_to(ROOT) else sys.argv[0]
+
+
+def write_record(section: str, markdown: str, data=None) -> Path:
+    """bench/results/<section>.json: what a doc section shows, as data (its tables, cell by
+    cell, and the script's own ``data``), with the machine, the day, the command and the hash
+    of the code that measured it. tests/test_citations.py ties the docs' quoted numbers to it."""
+    import json
+
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    record = {"section": section, "measured": time.strftime("%Y-%m-%d"), "machine": machine(),
+              "command": ["python", _script_name(), *sys.argv[1:]],
+              "code": CODE_AT_START, "tables": parse_tables(markdown)}
+    if data is not None:
+        record["data"] = data
+    path = RESULTS / f"{section}.json"
+    tmp = path.with_suffix(".json.part")
+    tmp.write_text(json.dumps(record, indent=1, default=float) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def update_doc(section: str, markdown: str, data=None) -> None:
+    """Replace the text between ``<!-- bench:section -->`` markers in docs/benchmarks.md, and
+    write the section's record (``write_record``)."""
     DOC.parent.mkdir(parents=True, exist_ok=True)
     text = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
     start, end = f"<!-- bench:{section} -->", f"<!-- /bench:{section} -->"
     stamp = time.strftime("%Y-%m-%d")
+    write_record(section, markdown, data)
     block = f"{start}\n_Measured {stamp} on {machine()}._\n\n{markdown}\n{end}"
     if start in text:
         text = re.sub(re.escape(start) + r".*?" + re.escape(end), lambda _: block, text,
@@ -90,6 +171,28 @@ class Timer:
 
     def __exit__(self, *exc):
         self.seconds = time.perf_counter() - self.t0
+
+
+#: the sofa collection the shape-space benches share: 80 sofas of seed 0, 16 test, 8 validation
+SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
+VAL_FRACTION = 0.1
+
+
+def bench_collection(path=SOFAS, family: str = "sofa", count: int = 80, seed: int = 0, **kw):
+    """The benches' collection at ``path``, generated if missing, and generated again (its
+    test split unchanged) if it has no validation split: every choice a bench makes is made
+    on ``coll.val``, and the numbers it reports on ``coll.test`` never saw it."""
+    from blender_sdf_recon.core.data import collection
+
+    path = Path(path)
+    if (path / "collection.json").is_file():
+        coll = collection.load(path)
+        if coll.val:
+            return coll
+        print(f"{path}: a collection without a validation split; generating it again",
+              flush=True)
+    return collection.generate(family, count, seed, path, val_fraction=VAL_FRACTION,
+                               overwrite=True, **kw)
 
 
 OPEN3D_PYTHON = ROOT / ".venv-open3d" / "bin" / "python"
@@ -124,3 +227,6 @@ def open3d_poisson(points, normals=None, depth: int = 8, k: int = 8) -> dict:
                 "normals": out["normals"], "seconds": float(out["seconds"]),
                 "estimate_seconds": float(out["estimate_seconds"]),
                 "version": str(out["version"])}
+
+
+CODE_AT_START = code_hash()

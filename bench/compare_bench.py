@@ -1,5 +1,5 @@
 """The Shape As Points document's Table 1 on our sofas: ``compare-spaces`` on the 80-sofa
-collection of bench/space_bench.py (64 train, 16 test; made here when missing).
+collection of the shape-space benches (56 train, 16 test, 8 validation; made when missing).
 
     .venv/bin/python bench/compare_bench.py [--models deepsdf onet sap] [--noise 0.005 0.025]
                                             [--methods poisson neural sap] [--shapes N] [--doc]
@@ -16,13 +16,11 @@ from __future__ import annotations
 
 import argparse
 
-from common import ROOT, isolate_blender_profile, update_doc
+from common import ROOT, SOFAS, bench_collection, isolate_blender_profile, update_doc
 from PIL import Image
 
-from blender_sdf_recon.core.data import collection
 from blender_sdf_recon.core.eval import compare
 
-SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
 OUT = ROOT / "out" / "bench" / "compare" / "sofa"
 
 
@@ -35,9 +33,7 @@ def main() -> None:
     ap.add_argument("--figure", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--doc", action="store_true")
     ns = ap.parse_args()
-    if not (SOFAS / "collection.json").is_file():
-        collection.generate("sofa", 80, 0, SOFAS)
-    coll = collection.load(SOFAS)
+    coll = bench_collection(SOFAS)
     report = compare.run(coll, ns.models, ns.noise, ns.methods, OUT, shapes=ns.shapes,
                          echo=print)
     md = (OUT / "table.md").read_text()

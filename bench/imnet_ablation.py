@@ -4,10 +4,13 @@ progressive (16^3 -> 32^3 -> 64^3) against straight-to-64^3 training.
     .venv/bin/python bench/imnet_ablation.py               # ~6 runs x budget; resumable
     .venv/bin/python bench/imnet_ablation.py --budget 60   # a quicker look
 
-Protocol: the ``sofa`` collection of bench/space_bench.py (80 shapes, seed 0; 64 train, 16
-test), IM-NET's voxel samples. Every recipe trains on the train split for ``--budget`` seconds
-of training time (evaluation time excluded) on one thread; progressive runs give the stages
-1/4, 1/4 and 1/2 of the budget. After every third epoch the test shapes are encoded from their
+Protocol: the ``sofa`` collection of the shape-space benches (80 shapes, seed 0; 56 train, 16
+test, 8 validation: ``common.bench_collection``), IM-NET's voxel samples. Every recipe trains on
+the train split for ``--budget`` seconds of training time (evaluation time excluded) on one
+thread; progressive runs give the stages 1/4, 1/4 and 1/2 of the budget. The recipe is chosen
+here, so it is judged on the validation shapes, never on the test shapes the IM-AE results are
+reported on (bench/imnet_bench.py). After every third epoch the validation shapes are encoded
+from their
 64^3 voxels and the occupancy is compared at 32,768 voxel centres drawn uniformly from each
 64^3 volume (MSE and IoU), and over their 64^3 training-style points (the band loss). A first
 version measured the band loss only, which cannot see the empty space (at 64^3 every sampled
@@ -26,9 +29,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
-from common import ROOT, table, update_doc  # noqa: E402
+from common import ROOT, SOFAS, bench_collection, table, update_doc  # noqa: E402
 
-from blender_sdf_recon.core.data import collection
 from blender_sdf_recon.core.spaces.imnet import model as imnet  # noqa: E402
 
 #: (name, settings overrides, progressive)
@@ -107,7 +109,7 @@ def loss_at(curve, t):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--collection", default=str(ROOT / "out" / "bench" / "space" / "sofa"))
+    ap.add_argument("--collection", default=str(SOFAS))
     ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "imnet" / "ablation.json"))
     ap.add_argument("--budget", type=float, default=180.0)
     ap.add_argument("--only", nargs="*", default=None, help="recipe numbers to run")
@@ -120,12 +122,10 @@ def main() -> None:
     # runs of the first version measured the band points only (no "volume" flag); they are
     # made again
     coll_dir = Path(ns.collection)
-    if not (coll_dir / "collection.json").is_file():
-        collection.generate("sofa", 80, 0, coll_dir)
-    coll = collection.load(coll_dir)
-    by = imnet.voxel_samples(coll, list(coll.train) + list(coll.test), (16, 32, 64))
+    coll = bench_collection(coll_dir, family=coll_dir.name)  # the folder is named after it
+    by = imnet.voxel_samples(coll, list(coll.train) + list(coll.val), (16, 32, 64))
     train = [by[n] for n in coll.train]
-    test = [by[n] for n in coll.test]
+    test = [by[n] for n in coll.val]  # the recipe is chosen here: on validation shapes
     points = volume_points(test)
     for i, (name, overrides, progressive) in enumerate(RECIPES):
         if ns.only is not None and str(i) not in ns.only:
@@ -156,13 +156,14 @@ def main() -> None:
     kind = f"{coll.family or coll_dir.name}s"
     md = (f"### IM-AE recipes at equal training time ({kind})\n\n"
           f"IM-AE recipes on {len(train)} {kind} at equal training time ({ns.budget:.0f} s, "
-          f"one thread; evaluation excluded). Test: the {len(test)} unseen {kind}, each "
+          f"one thread; evaluation excluded). Judged on the {len(test)} validation {kind} "
+          "(neither trained on nor in the test split the IM-AE results are reported on), each "
           "encoded from its 64^3 "
           f"voxels; volume MSE and IoU of the occupancy at {VOLUME_POINTS:,} voxel centres "
           "drawn uniformly from its 64^3 volume (what a reconstruction is judged on), and the "
           "training loss over its 64^3 sample points, which all lie within 3 voxels of the "
           "surface (bench/imnet_ablation.py). Other jobs shared the 2 cores, so the epochs "
-          "done in the budget vary (last column: test evaluations, one every third epoch); "
+          "done in the budget vary (last column: validation evaluations, one every third epoch); "
           f"'IoU at {3 * common} epochs' compares the recipes at equal work too.\n\n"
           + table(["recipe", "volume MSE at 1/4", "at 1/2", "at end", "IoU at end",
                    f"IoU at {3 * common} epochs", "band loss at end",

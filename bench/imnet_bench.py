@@ -45,7 +45,7 @@ from scipy import ndimage
 from skimage import measure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, table, update_doc  # noqa: E402
+from common import ROOT, SOFAS, bench_collection, table, update_doc  # noqa: E402
 
 from blender_sdf_recon.core import spaces
 from blender_sdf_recon.core.data import collection
@@ -79,12 +79,11 @@ def score(mesh, gt, samples: int) -> dict:
 
 
 def collection_for(family: str, out: Path):
-    d = (ROOT / "out" / "bench" / "space" / "sofa") if family == "sofa" else out / family
-    if not (d / "collection.json").is_file():
-        t0 = time.perf_counter()
-        collection.generate(family, 80, 0, d, test_fraction=0.2)
-        print(f"{family} collection: {time.perf_counter() - t0:.0f} s", flush=True)
-    return collection.load(d)
+    d = SOFAS if family == "sofa" else out / family
+    t0 = time.perf_counter()
+    coll = bench_collection(d, family=family)  # with the validation split
+    print(f"{family} collection: {time.perf_counter() - t0:.0f} s", flush=True)
+    return coll
 
 
 def voxel_pieces(coll, names) -> dict:

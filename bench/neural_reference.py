@@ -16,7 +16,7 @@ import argparse
 import json
 import time
 
-from common import ROOT, SHARED, table, update_doc
+from common import SHARED, table, update_doc
 
 from blender_sdf_recon import core
 from blender_sdf_recon.core import settings as S
@@ -82,8 +82,6 @@ def main():
         row = run_neural(name, neural, args.resolution, dense_too=True)
         print(json.dumps(row), flush=True)
         rows.append(row)
-    (ROOT / "bench" / "results").mkdir(exist_ok=True)
-    (ROOT / "bench" / "results" / "neural_reference.json").write_text(json.dumps(rows, indent=1))
     md = table(["cloud", "sampling s", "training s", "grid s (adaptive)", "grid s (dense)",
                 "meshing s", "total s", "Chamfer-L1 %", "normal cons.", "F@1%", "F@0.5%"],
                [[r["cloud"], r["sampling"], r["training"], r["grid"], r["grid_dense"],
@@ -95,7 +93,7 @@ def main():
                    f"epochs, grid {args.resolution})\n\nTotal = sampling + training + adaptive "
                    "grid evaluation + meshing (the default path); the dense column evaluates "
                    "every lattice point of the same grid with the same decoder, as the source "
-                   "code does.\n\n" + md)
+                   "code does.\n\n" + md, data=rows)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ from common import (
     ROOT,
     SHARED,
     Timer,
+    code_hash,
+    file_hash,
     isolate_blender_profile,
     machine,
     open3d_available,
@@ -70,26 +72,37 @@ def neural_run(cloud_path: Path, preset: str, out_dir: Path, epochs: int | None 
     stem = f"{cloud_path.stem}_{preset}"
     mesh_path, model_path = out_dir / f"{stem}.ply", out_dir / f"{stem}.pt"
     record = out_dir / f"{stem}.json"
+    # a finished run is reused only when it is this run: the same code (every source of the
+    # package and the benches), the same command line (every setting) and the same input
+    key = {"code": code_hash(), "args": [str(a) for a in _neural_args(
+        cloud_path, preset, mesh_path, model_path, epochs)], "input": file_hash(cloud_path)}
     if RESUME and record.exists() and mesh_path.exists() and model_path.exists():
         row = json.loads(record.read_text())
-        if row.get("epochs") == epochs:
+        if row.get("key") == key:
             print(f"(resumed {stem} from {record.name})", flush=True)
             when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(record.stat().st_mtime))
             row["resumed"] = when
             return row
+        print(f"({stem}: the earlier run was made by other code or settings; rerunning)",
+              flush=True)
     row = _neural_run(cloud_path, preset, mesh_path, model_path, epochs)
-    row["epochs"] = epochs
+    row["epochs"], row["key"] = epochs, key
     record.write_text(json.dumps(row))
     return row
 
 
-def _neural_run(cloud_path: Path, preset: str, mesh_path: Path, model_path: Path,
-                epochs: int | None) -> dict:
+def _neural_args(cloud_path: Path, preset: str, mesh_path: Path, model_path: Path,
+                 epochs: int | None) -> list:
     args = ["reconstruct", cloud_path, "--method", "neural", "--preset", preset, "--resolution",
             128, "--out", mesh_path, "--save-model", model_path]
     if epochs is not None and preset == "reference":
         args += ["--epochs", epochs]
-    summary, wall = cli(*args)
+    return args
+
+
+def _neural_run(cloud_path: Path, preset: str, mesh_path: Path, model_path: Path,
+                epochs: int | None) -> dict:
+    summary, wall = cli(*_neural_args(cloud_path, preset, mesh_path, model_path, epochs))
     t = summary["timings"]
     return {"cloud": cloud_path.stem, "preset": preset, "sampling": t.get("sampling", 0.0),
             "training": t.get("training", 0.0), "grid": t.get("extract", 0.0),
@@ -270,8 +283,10 @@ def main():
     global RESUME
     RESUME = args.resume
     print(machine(), flush=True)
-    out_dir = ROOT / "bench" / "results"
-    out_dir.mkdir(exist_ok=True)
+    # the meshes and decoders of the runs (large, not committed); the records of the sections
+    # go to bench/results/ (update_doc)
+    out_dir = ROOT / "out" / "bench" / "run_all"
+    out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {}
     sections = {}
     if not want & {"fast_vs_reference", "neural_reference"}:

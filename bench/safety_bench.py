@@ -12,7 +12,7 @@
    process, peak RSS above the baseline: the constants of metrics.check_evaluate_memory and
    setmetrics.check_set_memory.
 
-Prints the tables, writes them into docs/benchmarks.md and bench/results/safety_bench.json.
+Prints the tables, writes them into docs/benchmarks.md and bench/results/safety.json.
 """
 
 from __future__ import annotations
@@ -134,14 +134,10 @@ def main():
           f"process per row, a sphere's mesh; the checks refuse what the estimate puts above "
           f"the memory limit or 90 % of the free memory):\n\n{t3}")
     print(md)
-    results = ROOT / "bench" / "results"
-    results.mkdir(exist_ok=True)
-    (results / "safety_bench.json").write_text(json.dumps(
-        {"consistency": records, "noisy": noisy_records, "memory": mem_records,
-         "repair_above": R.NORMALS_REPAIR_ABOVE, "estimate_above": R.NORMALS_ESTIMATE_ABOVE},
-        indent=1) + "\n")
+    data = {"consistency": records, "noisy": noisy_records, "memory": mem_records,
+            "repair_above": R.NORMALS_REPAIR_ABOVE, "estimate_above": R.NORMALS_ESTIMATE_ABOVE}
     if not args.no_doc:
-        update_doc("safety", md)
+        update_doc("safety", md, data=data)
 
 
 if __name__ == "__main__":

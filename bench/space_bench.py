@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, table, update_doc  # noqa: E402
+from common import ROOT, bench_collection, table, update_doc  # noqa: E402
 
 from blender_sdf_recon import core  # noqa: E402
 from blender_sdf_recon.core import spaces  # noqa: E402
@@ -90,11 +90,9 @@ def main() -> None:
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
     coll_dir = out / "sofa"
-    if not (coll_dir / "collection.json").exists():
-        t0 = time.perf_counter()
-        collection.generate("sofa", ns.count, 0, coll_dir, test_fraction=0.2)
-        print(f"collection: {time.perf_counter() - t0:.1f} s", flush=True)
-    coll = collection.load(coll_dir)
+    t0 = time.perf_counter()
+    coll = bench_collection(coll_dir, count=ns.count)  # with the validation split
+    print(f"collection: {time.perf_counter() - t0:.1f} s", flush=True)
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
 

@@ -3,19 +3,21 @@
 
     .venv/bin/python bench/space_checks.py
 
-1. ONet's mesh threshold: volume IoU of the 16 unseen sofas (3,000 points, noise 0.005, one
+1. ONet's mesh threshold: volume IoU of the 8 validation sofas (3,000 points, noise 0.005, one
    encoder pass each) against their 100,000 labelled box points, at probability 0.2 (ONet's
    own), 0.3 and 0.5 (``ONetSettings.threshold``).
 2. The SAP space's meshing smoothing (``SapNetSettings.field_sigma``): Chamfer-L2 of the
    reconstruction meshed at 128^3 with 2 (the training width), 1, 0.5 and 0 voxels of
-   smoothing, on 8 unseen and 8 training sofas, at both noise levels.
-Prints the tables; nothing is cached.
+   smoothing, on the 8 validation and 8 training sofas, at both noise levels.
+Both choices are made on the collection's validation split (``bench_collection``), which neither
+the training nor the compare-spaces table (reported on the 16 test sofas) ever sees. Prints
+the tables; nothing is cached.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from common import ROOT, table
+from common import ROOT, SOFAS, bench_collection, table
 
 from blender_sdf_recon.core import spaces
 from blender_sdf_recon.core.data import collection
@@ -24,15 +26,14 @@ from blender_sdf_recon.core.meshing.extract import extract_surface
 from blender_sdf_recon.core.methods.sap import indicator_field
 from blender_sdf_recon.core.spaces.onet import model as onet
 
-SOFAS = ROOT / "out" / "bench" / "space" / "sofa"
 MODELS = ROOT / "out" / "bench" / "compare" / "sofa" / "models"
 
 
 def onet_thresholds(coll) -> str:
     model, space = spaces.load(MODELS / "onet-fast-0.005.safetensors")
-    labelled = onet.occupancy_samples(coll, coll.test, space.settings.box_points)
+    labelled = onet.occupancy_samples(coll, coll.val, space.settings.box_points)
     ious = {t: [] for t in (0.2, 0.3, 0.5)}
-    for i, name in enumerate(coll.test):
+    for i, name in enumerate(coll.val):
         pts, _ = collection.input_cloud(coll.mesh(name), 3000, 0.005,
                                         compare.cloud_seed(i, 0.005))
         code, _ = model.fit(space, pts, None, iterations=0, seed=0)
@@ -51,7 +52,7 @@ def sap_smoothing(coll) -> str:
     rows = []
     for noise in (0.005, 0.025):
         space = model.load(MODELS / f"sap-fast-{noise:g}.safetensors")
-        for split, names in (("unseen", coll.test[:8]), ("training", coll.train[:8])):
+        for split, names in (("validation", coll.val[:8]), ("training", coll.train[:8])):
             codes = []
             for i, name in enumerate(names):
                 pts, _ = collection.input_cloud(coll.mesh(name), 3000, noise,
@@ -73,7 +74,7 @@ def sap_smoothing(coll) -> str:
 
 
 def main() -> None:
-    coll = collection.load(SOFAS)
+    coll = bench_collection(SOFAS)
     print(onet_thresholds(coll), flush=True)
     print(sap_smoothing(coll))
 

@@ -254,6 +254,20 @@ def main():
                                        for name, _, _ in rows]
                       for s in ns.shapes for c in ns.points])
     cases_total = len(ns.shapes) * len(ns.points)
+
+    def any_change(name) -> str:
+        """Every case where the row is below the baseline at all, whatever the tolerances say:
+        a tolerance must not hide a pattern (the NC of 8 of 20 cases was lower, all within
+        0.002)."""
+        pairs = [(find(s, c, name), find(s, c, base_name)) for s in ns.shapes for c in ns.points]
+        pairs = [(a, b) for a, b in pairs if "error" not in a and "error" not in b]
+        nc = [b["nc"] - a["nc"] for a, b in pairs if a["nc"] < b["nc"]]
+        ch = [a["chamfer"] / b["chamfer"] - 1 for a, b in pairs if a["chamfer"] > b["chamfer"]]
+        return (f"`{name}` has a lower NC than `{base_name}` in {len(nc)} of {len(pairs)} "
+                f"cases" + (f" (by at most {max(nc):.4f})" if nc else "")
+                + f" and a higher Chamfer in {len(ch)}"
+                + (f" (by at most {100 * max(ch):.1f} %)" if ch else ""))
+
     rows_note = "; ".join(
         f"`{name}` = `{', '.join(f'{k}={v}' for k, v in pairs.items()) or '(defaults)'}`"
         for name, _, pairs in rows)
@@ -266,7 +280,7 @@ def main():
         f"mesh). Worse: Chamfer above the baseline's by more than {100 * ns.tolerance:g} %, NC "
         f"below it by more than {ns.nc_tolerance:g}, or failed. "
         + "; ".join(f"`{name}` worse in {n} of {cases_total} cases" for name, n in totals.items())
-        + ".")
+        + ". Without tolerances: " + "; ".join(any_change(name) for name in totals) + ".")
     print()
     print(per_case)
     print()
@@ -278,7 +292,8 @@ def main():
                                              "cases": results, "machine": machine()},
                                             indent=1, default=float))
     if ns.doc:
-        update_doc(ns.doc, text + "\n\n" + caption + "\n\n" + per_case)
+        update_doc(ns.doc, text + "\n\n" + caption + "\n\n" + per_case,
+                   data={"rows": {n: p for n, _, p in rows}, "cases": results})
         print(f"\nwrote section {ns.doc!r} of docs/benchmarks.md")
 
 

@@ -1,0 +1,290 @@
+"""The one command behind the published numbers: check them, refresh them, or regenerate them.
+
+    .venv/bin/python bench/docs.py              # check: every quoted number and included table
+                                                # matches what the benches wrote; which records
+                                                # are stale (other code) or missing
+    .venv/bin/python bench/docs.py --write      # copy the records' numbers into the docs
+    .venv/bin/python bench/docs.py --run cheap  # rerun the jobs whose record is missing or was
+                                                # made by other code or settings, then --write
+    .venv/bin/python bench/docs.py --run all    # the same for every job (many hours on 2 cores)
+    .venv/bin/python bench/docs.py --run repair tangent --force   # these, even if current
+
+Each bench writes its section of docs/benchmarks.md and a record, ``bench/results/<section>.json``
+(the tables cell by cell, the machine, the day, the command and the hash of the code: see
+``common.write_record``). The README and the other docs never type a number a bench measured;
+they either include a generated file::
+
+    <!-- include:docs/figures/comparison.md -->
+    ...the file's text, kept equal by --write...
+    <!-- /include -->
+
+or cite one cell of a record's table, by its row's first cell and its column's header::
+
+    <!-- cite:repair "thin_figure (1,000)" "Neural repaired %" -->0.103<!-- /cite -->
+
+``tests/test_citations.py`` runs the check, so a number edited by hand, or a table left behind by
+a rerun, fails the tests. A job's record is reused only when its code hash and its command (all
+its settings) are the current ones; ``--run`` redoes the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+from common import RESULTS, ROOT, code_hash, file_hash
+
+#: the files whose numbers are checked
+DOCS = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md"))]
+
+INCLUDE = re.compile(r"<!-- include:(\S+) -->\n(.*?)<!-- /include -->", re.S)
+CITE = re.compile(r'<!-- cite:(\S+) "([^"]*)" "([^"]*)" -->(.*?)<!-- /cite -->')
+
+
+@dataclass
+class Job:
+    """One command that writes some records (sections) or files; ``minutes`` on the 2-core
+    machine, roughly, to choose what ``--run cheap`` does."""
+
+    name: str
+    command: list[str]
+    records: tuple[str, ...] = ()
+    files: tuple[str, ...] = ()
+    minutes: float = 1.0
+
+    def argv(self) -> list[str]:
+        return [sys.executable, *self.command]
+
+
+PY = ["-m", "blender_sdf_recon"]
+JOBS = [
+    Job("figure", [*PY, "figure", "--out", "docs/figures/comparison.png"],
+        files=("docs/figures/comparison.md", "docs/figures/comparison.csv",
+               "docs/figures/comparison.png"), minutes=2),
+    Job("figure-all", [*PY, "figure", "--methods", "tangent", "poisson", "neural", "--out",
+                       "docs/figures/comparison_all.png"],
+        files=("docs/figures/comparison_all.md", "docs/figures/comparison_all.csv",
+               "docs/figures/comparison_all.png"), minutes=3),
+    Job("demo", [*PY, "demo", "--out", "docs/figures/demo"],
+        files=("docs/figures/demo/comparison.md", "docs/figures/demo/comparison.csv",
+               "docs/figures/demo/comparison.png"), minutes=3),
+    Job("tangent", ["bench/tangent.py"], ("tangent",), minutes=1),
+    Job("repair", ["bench/repair_bench.py"], ("repair",), minutes=10),
+    Job("normals", ["bench/normals_bench.py"], ("normals",), minutes=10),
+    Job("io", ["bench/io_bench.py"], ("io",), minutes=10),
+    Job("threads", ["bench/threads_bench.py"], ("threads",), minutes=15),
+    Job("cancel", ["bench/cancel_bench.py"], ("cancel",), minutes=10),
+    Job("safety", ["bench/safety_bench.py"], ("safety",), minutes=15),
+    Job("fast_ablation", ["bench/fast_ablation.py"], ("fast_ablation",), minutes=40),
+    Job("occupancy", ["bench/occupancy_bench.py", "--doc"], ("occupancy",), minutes=30),
+    Job("sap", ["bench/sap_bench.py", "--doc"], ("sap",), minutes=30),
+    Job("sweep", ["bench/sweep_bench.py", "--doc", "sweep"], ("sweep",), minutes=30),
+    Job("dense", ["bench/dense_bench.py", "--points", "1000000", "--depths", "10", "--doc",
+                  "dense"], ("dense",), minutes=30),
+    Job("dense10m", ["bench/dense_bench.py", "--points", "10000000", "--seed", "2", "--depths",
+                     "11", "--no-floor", "--doc", "dense10m"], ("dense10m",), minutes=40),
+    Job("run_all", ["bench/run_all.py"], ("fast_vs_reference", "neural_reference",
+                                          "generalisation", "speed", "poisson"), minutes=70),
+    Job("spaces", ["bench/space_bench.py"], ("spaces",), minutes=60),
+    Job("imnet-ablation", ["bench/imnet_ablation.py"], ("imnet-ablation",), minutes=40),
+    Job("imnet", ["bench/imnet_bench.py"], ("imnet",), minutes=90),
+    Job("compare", ["bench/compare_bench.py", "--doc"], ("compare",), minutes=90),
+    Job("torch-bundle", ["bench/torch_bundle_bench.py"], ("torch-bundle",), minutes=30),
+]
+CHEAP_MINUTES = 10
+
+
+# ---- the records
+
+
+def load_record(section: str) -> dict | None:
+    path = RESULTS / f"{section}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def cell(record: dict, row: str, column: str) -> str:
+    """The cell of the first table of ``record`` with a row whose first cell is ``row`` and a
+    column headed ``column``."""
+    for table in record["tables"]:
+        if column in table["headers"]:
+            at = table["headers"].index(column)
+            for cells in table["rows"]:
+                if cells and cells[0] == row:
+                    return cells[at]
+    raise KeyError(f"no row '{row}' with a column '{column}' in {record['section']}.json")
+
+
+def status(job: Job, current: str) -> str:
+    """'current', 'stale: …' or 'missing' for a job's records (files are checked by content
+    through the includes, not here)."""
+    if not job.records:  # a command that writes files: its record says which, and their hashes
+        record = load_record(job.name)
+        if record is None:
+            return "missing"
+        if record.get("code") != current:
+            return f"stale: code {record.get('code')} (now {current})"
+        if record.get("command", [None])[1:] != job.command:
+            return "stale: command " + " ".join(record.get("command", [])[1:])
+        for name, digest in record.get("files", {}).items():
+            if not (ROOT / name).exists() or file_hash(ROOT / name) != digest:
+                return f"stale: {name} changed since the run"
+        return "current"
+    found = [load_record(s) for s in job.records]
+    if any(r is None for r in found):
+        return "missing"
+    for r in found:
+        if r.get("code") != current:
+            return f"stale: code {r.get('code')} (now {current})"
+        if r.get("command", [None])[1:] != job.command:
+            return "stale: command " + " ".join(r.get("command", [])[1:])
+    return "current"
+
+
+def record_files(job: Job, code: str) -> None:
+    """bench/results/<job>.json for a command that writes files (a figure and its tables)."""
+    from common import machine
+
+    record = {"section": job.name, "measured": time.strftime("%Y-%m-%d"), "machine": machine(),
+              "command": ["python", *job.command], "code": code,
+              "files": {name: file_hash(ROOT / name) for name in job.files}}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{job.name}.json").write_text(json.dumps(record, indent=1) + "\n")
+
+
+# ---- the docs
+
+
+def problems_in(path: str, text: str) -> list[str]:
+    """Includes and citations of one doc that differ from their source."""
+    found = []
+    for match in INCLUDE.finditer(text):
+        src = ROOT / match.group(1)
+        line = text.count("\n", 0, match.start()) + 1
+        if not src.exists():
+            found.append(f"{path}:{line}: includes {match.group(1)}, which does not exist")
+        elif match.group(2).strip() != src.read_text().strip():
+            found.append(f"{path}:{line}: the text included from {match.group(1)} differs from "
+                         "the file (bench/docs.py --write copies it)")
+    for match in CITE.finditer(text):
+        section, row, column, quoted = match.groups()
+        line = text.count("\n", 0, match.start()) + 1
+        record = load_record(section)
+        if record is None:
+            found.append(f"{path}:{line}: cites {section}, which has no record "
+                         f"(bench/results/{section}.json)")
+            continue
+        try:
+            value = cell(record, row, column)
+        except KeyError as err:
+            found.append(f"{path}:{line}: {err.args[0]}")
+            continue
+        if quoted != value:
+            found.append(f"{path}:{line}: quotes {quoted} for {section} '{row}' / '{column}', "
+                         f"the record says {value}")
+    return found
+
+
+def refreshed(text: str) -> str:
+    def include(match):
+        src = ROOT / match.group(1)
+        if not src.exists():
+            return match.group(0)
+        return f"<!-- include:{match.group(1)} -->\n{src.read_text().strip()}\n<!-- /include -->"
+
+    def cite(match):
+        section, row, column, quoted = match.groups()
+        record = load_record(section)
+        try:
+            value = cell(record, row, column) if record else quoted
+        except KeyError:
+            value = quoted
+        return f'<!-- cite:{section} "{row}" "{column}" -->{value}<!-- /cite -->'
+
+    return CITE.sub(cite, INCLUDE.sub(include, text))
+
+
+STATUS = re.compile(r"<!-- status -->\n.*?<!-- /status -->", re.S)
+
+
+def status_block() -> str:
+    """What docs/benchmarks.md says about its own sections: for each job, when and by which
+    code its record was made, or that it has none (a section written before records existed,
+    by code older than the validation splits and the code hashes: its numbers stand as
+    measured then, and ``--run`` redoes it)."""
+    rows = ["| job | command | record |", "|---|---|---|"]
+    for job in JOBS:
+        names = job.records or (job.name,)
+        found = [load_record(n) for n in names]
+        if all(r is not None for r in found):
+            when = ", ".join(sorted({f"{r.get('measured')} (code {r.get('code')})"
+                                     for r in found}))
+        else:
+            when = "none: written before records existed, not regenerated since"
+        rows.append(f"| {job.name} | `{' '.join(job.command)}` | {when} |")
+    return "<!-- status -->\n" + "\n".join(rows) + "\n<!-- /status -->"
+
+
+def check(docs=DOCS) -> list[str]:
+    return [p for doc in docs for p in problems_in(doc, (ROOT / doc).read_text())]
+
+
+def write(docs=DOCS) -> list[str]:
+    changed = []
+    for doc in docs:
+        path = ROOT / doc
+        text = path.read_text()
+        new = refreshed(text)
+        if STATUS.search(new):
+            new = STATUS.sub(lambda _: status_block(), new)
+        if new != text:
+            path.write_text(new)
+            changed.append(doc)
+    return changed
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--write", action="store_true", help="copy the records into the docs")
+    parser.add_argument("--run", nargs="+", metavar="JOB",
+                        help="rerun these jobs ('cheap': those of at most "
+                             f"{CHEAP_MINUTES} minutes; 'all'), then --write")
+    parser.add_argument("--force", action="store_true", help="rerun even current records")
+    ns = parser.parse_args(argv)
+    current = code_hash()
+    if ns.run:
+        names = {j.name for j in JOBS}
+        unknown = set(ns.run) - names - {"cheap", "all"}
+        if unknown:
+            parser.error(f"unknown job(s) {', '.join(sorted(unknown))}; jobs: "
+                         f"{', '.join(sorted(names))}")
+        chosen = [j for j in JOBS if "all" in ns.run or j.name in ns.run
+                  or ("cheap" in ns.run and j.minutes <= CHEAP_MINUTES)]
+        for job in chosen:
+            state = status(job, current)
+            if state == "current" and not ns.force:
+                print(f"{job.name}: current, reused")
+                continue
+            print(f"{job.name}: {state}: running {' '.join(job.command)}", flush=True)
+            subprocess.run(job.argv(), cwd=ROOT, check=True)
+            if not job.records:
+                record_files(job, current)
+        ns.write = True
+    if ns.write:
+        for doc in write():
+            print(f"updated {doc}")
+    print(f"code {current}")
+    for job in JOBS:
+        print(f"  {job.name:15s} {status(job, current)}")
+    found = check()
+    for line in found:
+        print(line, file=sys.stderr)
+    return 1 if found else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

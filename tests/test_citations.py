@@ -1,0 +1,61 @@
+"""The numbers the README and the docs show are the benches' (bench/docs.py): an included file
+equals the file, a cited cell equals the cell of the record it names. A number edited by hand,
+or a table left behind by a rerun, fails here."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "bench"))
+import docs as D  # noqa: E402
+
+
+def test_every_included_file_and_cited_number_matches_its_source():
+    problems = D.check()
+    assert not problems, "\n".join(problems)
+
+
+def test_the_readme_includes_the_figure_table():
+    assert "<!-- include:docs/figures/comparison.md -->" in (ROOT / "README.md").read_text()
+
+
+def test_an_edited_number_fails(tmp_path, monkeypatch):
+    """The check on a deliberately edited copy: one digit of the README's table, one cited
+    number, an include whose file is gone, a cite of a record that does not exist."""
+    monkeypatch.setattr(D, "RESULTS", tmp_path)
+    (tmp_path / "demo.json").write_text(json.dumps({"section": "demo", "tables": [
+        {"headers": ["cloud", "Chamfer %"], "rows": [["bunny", "0.110"], ["sphere", "0.025"]]}]}))
+    good = ('<!-- cite:demo "bunny" "Chamfer %" -->0.110<!-- /cite --> and\n'
+            "<!-- include:docs/figures/comparison.md -->\n"
+            + (ROOT / "docs/figures/comparison.md").read_text() + "<!-- /include -->\n")
+    assert D.problems_in("x.md", good) == []
+    edited = good.replace("-->0.110<", "-->0.111<")
+    assert "quotes 0.111 for demo 'bunny' / 'Chamfer %', the record says 0.110" in \
+        D.problems_in("x.md", edited)[0]
+    table = (ROOT / "docs/figures/comparison.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| bunny-1000"))
+    cells = row.split("|")
+    cells[5] = " 9.999 "
+    edited = good.replace(row, "|".join(cells))
+    assert "differs from the file" in D.problems_in("x.md", edited)[0]
+    gone = good.replace("docs/figures/comparison.md", "docs/figures/nothing.md")
+    assert "does not exist" in D.problems_in("x.md", gone)[0]
+    nocite = good.replace("cite:demo", "cite:nosuch")
+    assert "has no record" in D.problems_in("x.md", nocite)[0]
+    wrongrow = good.replace('"bunny"', '"torus"')
+    assert "no row 'torus'" in D.problems_in("x.md", wrongrow)[0]
+    # --write puts the record's number back
+    assert "9.999" not in D.refreshed(edited) and D.problems_in("x.md", D.refreshed(edited)) == []
+
+
+@pytest.mark.parametrize("job", D.JOBS, ids=lambda j: j.name)
+def test_every_job_names_a_script_that_exists(job):
+    script = job.command[0]
+    if script == "-m":
+        assert job.command[1] == "blender_sdf_recon"
+    else:
+        assert (ROOT / script).is_file(), script
