@@ -145,6 +145,19 @@ def status(job: Job, current: str) -> str:
     return "current"
 
 
+def _env() -> dict:
+    """The jobs' environment: the package importable, and a Blender profile of their own (the
+    figures import bpy), so nothing is read from or left in the user's."""
+    import os
+    import tempfile
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    profile = tempfile.mkdtemp(prefix="sdf_docs_profile_")
+    for key in ("BLENDER_USER_CONFIG", "BLENDER_USER_SCRIPTS", "BLENDER_USER_EXTENSIONS"):
+        env.setdefault(key, profile)
+    return env
+
+
 def record_files(job: Job, code: str) -> None:
     """bench/results/<job>.json for a command that writes files (a figure and its tables)."""
     from common import machine
@@ -270,7 +283,7 @@ def main(argv=None) -> int:
                 print(f"{job.name}: current, reused")
                 continue
             print(f"{job.name}: {state}: running {' '.join(job.command)}", flush=True)
-            subprocess.run(job.argv(), cwd=ROOT, check=True)
+            subprocess.run(job.argv(), cwd=ROOT, check=True, env=_env())
             if not job.records:
                 record_files(job, current)
         ns.write = True
