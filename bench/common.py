@@ -72,16 +72,30 @@ def table(headers: list[str], rows: list[list]) -> str:
 RESULTS = ROOT / "bench" / "results"
 
 
-def code_hash() -> str:
-    """sha256 (16 hex digits) of the package's and the benches' Python sources: a result record
-    made by other code than this is not this code's result."""
+def code_hash(script=None) -> str:
+    """sha256 (16 hex digits) of the code a measurement depends on: every source of the package,
+    bench/common.py and bench/open3d_worker.py, and, for a bench ``script``, that script and the
+    bench modules it imports (read from its import statements, transitively). A record made by
+    other code than this is not this code's result; a change to another bench is no change."""
+    import ast
     import hashlib
 
+    bench = ROOT / "bench"
+    files = {*(ROOT / "blender_sdf_recon").rglob("*.py"), bench / "common.py",
+             bench / "open3d_worker.py"}
+    todo = [Path(script).resolve()] if script else []
+    while todo:
+        path = todo.pop()
+        if path in files or not path.is_file():
+            continue
+        files.add(path)
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module
+                     and not node.level else [])
+            todo += [bench / f"{n}.py" for n in names if (bench / f"{n}.py").is_file()]
     digest = hashlib.sha256()
-    # bench/docs.py only copies numbers around: it changes no measurement
-    files = sorted([*(ROOT / "blender_sdf_recon").rglob("*.py"),
-                    *(p for p in (ROOT / "bench").glob("*.py") if p.name != "docs.py")])
-    for path in files:
+    for path in sorted(p for p in files if p.is_file()):
         digest.update(path.relative_to(ROOT).as_posix().encode() + b"\0")
         digest.update(path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
@@ -229,4 +243,10 @@ def open3d_poisson(points, normals=None, depth: int = 8, k: int = 8) -> dict:
                 "version": str(out["version"])}
 
 
-CODE_AT_START = code_hash()
+def _entry_script():
+    script = Path(sys.argv[0]).resolve() if sys.argv and sys.argv[0] else None
+    return script if script and script.parent == ROOT / "bench" and script.suffix == ".py" \
+        else None
+
+
+CODE_AT_START = code_hash(_entry_script())

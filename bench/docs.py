@@ -84,8 +84,13 @@ JOBS = [
     Job("occupancy", ["bench/occupancy_bench.py", "--doc"], ("occupancy",), minutes=30),
     Job("sap", ["bench/sap_bench.py", "--doc"], ("sap",), minutes=30),
     Job("sweep", ["bench/sweep_bench.py", "--doc", "sweep"], ("sweep",), minutes=30),
-    Job("dense", ["bench/dense_bench.py", "--points", "1000000", "--depths", "10", "--doc",
-                  "dense"], ("dense",), minutes=30),
+    # the speed claim on three shapes of different genus and detail, each over three clouds
+    Job("dense", ["bench/dense_bench.py", "--points", "1000000", "--depths", "10", "--seeds",
+                  "0", "1", "2", "--doc", "dense"], ("dense",), minutes=12),
+    *[Job(f"dense-{shape}", ["bench/dense_bench.py", "--points", "1000000", "--depths", "10",
+                             "--seeds", "0", "1", "2", "--shape", shape, "--doc",
+                             f"dense-{shape}"], (f"dense-{shape}",), minutes=12)
+      for shape in ("torus", "thin_figure")],
     Job("dense10m", ["bench/dense_bench.py", "--points", "10000000", "--seed", "2", "--depths",
                      "11", "--no-floor", "--doc", "dense10m"], ("dense10m",), minutes=40),
     Job("run_all", ["bench/run_all.py"], ("fast_vs_reference", "neural_reference",
@@ -108,20 +113,30 @@ def load_record(section: str) -> dict | None:
 
 
 def cell(record: dict, row: str, column: str) -> str:
-    """The cell of the first table of ``record`` with a row whose first cell is ``row`` and a
-    column headed ``column``."""
+    """The cell of the first table of ``record`` with a row whose first cell is ``row`` (or,
+    where the first cells repeat, whose first cells are ``row``'s parts: "bunny-1000 :: + Hermite
+    refinement (default)"; not "|", which would split a table cell the citation stands in) and
+    a column headed ``column``."""
+    key = [part.strip() for part in row.split(" :: ")]
     for table in record["tables"]:
         if column in table["headers"]:
             at = table["headers"].index(column)
             for cells in table["rows"]:
-                if cells and cells[0] == row:
+                if cells[:len(key)] == key:
                     return cells[at]
     raise KeyError(f"no row '{row}' with a column '{column}' in {record['section']}.json")
 
 
-def status(job: Job, current: str) -> str:
+def job_code(job: Job) -> str:
+    """The hash of the code ``job`` depends on (``common.code_hash`` of its script)."""
+    script = job.command[0]
+    return code_hash(ROOT / script if script.endswith(".py") else None)
+
+
+def status(job: Job) -> str:
     """'current', 'stale: …' or 'missing' for a job's records (files are checked by content
     through the includes, not here)."""
+    current = job_code(job)
     if not job.records:  # a command that writes files: its record says which, and their hashes
         record = load_record(job.name)
         if record is None:
@@ -268,7 +283,7 @@ def main(argv=None) -> int:
                              f"{CHEAP_MINUTES} minutes; 'all'), then --write")
     parser.add_argument("--force", action="store_true", help="rerun even current records")
     ns = parser.parse_args(argv)
-    current = code_hash()
+    current = code_hash()  # the package's alone; each job adds its own scripts
     if ns.run:
         names = {j.name for j in JOBS}
         unknown = set(ns.run) - names - {"cheap", "all"}
@@ -278,21 +293,22 @@ def main(argv=None) -> int:
         chosen = [j for j in JOBS if "all" in ns.run or j.name in ns.run
                   or ("cheap" in ns.run and j.minutes <= CHEAP_MINUTES)]
         for job in chosen:
-            state = status(job, current)
+            state = status(job)
             if state == "current" and not ns.force:
                 print(f"{job.name}: current, reused")
                 continue
             print(f"{job.name}: {state}: running {' '.join(job.command)}", flush=True)
+            code_before = job_code(job)
             subprocess.run(job.argv(), cwd=ROOT, check=True, env=_env())
             if not job.records:
-                record_files(job, current)
+                record_files(job, code_before)
         ns.write = True
     if ns.write:
         for doc in write():
             print(f"updated {doc}")
-    print(f"code {current}")
+    print(f"package code {current}")
     for job in JOBS:
-        print(f"  {job.name:15s} {status(job, current)}")
+        print(f"  {job.name:15s} {status(job)}")
     found = check()
     for line in found:
         print(line, file=sys.stderr)

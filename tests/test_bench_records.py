@@ -41,19 +41,26 @@ def test_a_resumed_run_must_be_this_code_these_settings_this_input(tmp_path, mon
     assert len(calls) == 5
 
 
-def test_the_code_hash_follows_every_source(tmp_path, monkeypatch):
+def test_the_code_hash_follows_the_code_a_bench_depends_on(tmp_path, monkeypatch):
     (tmp_path / "blender_sdf_recon" / "core").mkdir(parents=True)
-    (tmp_path / "bench").mkdir()
+    bench = tmp_path / "bench"
+    bench.mkdir()
     source = tmp_path / "blender_sdf_recon" / "core" / "a.py"
     source.write_text("X = 1\n")
-    (tmp_path / "bench" / "b.py").write_text("Y = 1\n")
-    (tmp_path / "bench" / "docs.py").write_text("Z = 1\n")
+    (bench / "common.py").write_text("C = 1\n")
+    (bench / "helper.py").write_text("H = 1\n")
+    (bench / "one.py").write_text("import json\nfrom helper import H\nfrom common import C\n")
+    (bench / "other.py").write_text("O = 1\n")
     monkeypatch.setattr(common, "ROOT", tmp_path)
-    before = common.code_hash()
-    (tmp_path / "bench" / "docs.py").write_text("Z = 2\n")   # copies numbers, measures nothing
-    assert common.code_hash() == before
-    source.write_text("X = 2\n")
-    assert common.code_hash() != before
+    before = common.code_hash(bench / "one.py")
+    (bench / "other.py").write_text("O = 2\n")       # another bench: no change
+    assert common.code_hash(bench / "one.py") == before
+    for path, text in ((bench / "helper.py", "H = 2\n"), (bench / "common.py", "C = 2\n"),
+                       (source, "X = 2\n"), (bench / "one.py", "from helper import H\n")):
+        path.write_text(text)                          # what it imports, the package, itself
+        after = common.code_hash(bench / "one.py")
+        assert after != before, path
+        before = after
 
 
 def test_a_record_keeps_the_tables_cell_by_cell(tmp_path, monkeypatch):
@@ -66,7 +73,7 @@ def test_a_record_keeps_the_tables_cell_by_cell(tmp_path, monkeypatch):
         {"headers": ["cloud", "Chamfer %", "faces"],
          "rows": [["bunny", "0.110", "1,024"], ["sphere", "0.025", "96"]]},
         {"headers": ["a", "b"], "rows": [["x", "1"]]}]
-    assert record["data"] == {"seed": 3} and record["code"] == common.code_hash()
+    assert record["data"] == {"seed": 3} and record["code"] == common.CODE_AT_START
     assert record["section"] == "demo" and "cores" in record["machine"]
 
 

@@ -59,3 +59,15 @@ def test_every_job_names_a_script_that_exists(job):
         assert job.command[1] == "blender_sdf_recon"
     else:
         assert (ROOT / script).is_file(), script
+
+
+def test_a_row_whose_first_cells_repeat_is_named_by_several(tmp_path, monkeypatch):
+    monkeypatch.setattr(D, "RESULTS", tmp_path)
+    (tmp_path / "n.json").write_text(json.dumps({"section": "n", "tables": [
+        {"headers": ["cloud", "normals", "s"],
+         "rows": [["bunny", "PCA", "0.01"], ["bunny", "Hermite", "3.14"]]}]}))
+    text = '| x | <!-- cite:n "bunny :: Hermite" "s" -->3.14<!-- /cite --> |'
+    assert D.problems_in("x.md", text) == []
+    assert "says 3.14" in D.problems_in("x.md", text.replace("3.14<", "0.01<"))[0]
+    # the first row of that cloud when only its first cell is given
+    assert D.problems_in("x.md", '<!-- cite:n "bunny" "s" -->0.01<!-- /cite -->') == []
