@@ -8,9 +8,10 @@ object with its display modifier), best of 3, on --points points (0 skips it, an
 Then the peak memory (the process's maximum RSS above what Python and numpy take before
 reading) of reading each --rss size from .pts text and binary .ply, each read in a fresh
 process, by this checkout's reader and by the readers of each --before revision (default
-49272f9, before the readers streamed, and HEAD, the committed reader), extracted from git into
-a temporary folder. All read the same files: .pts with 9 significant digits and float32
-binary PLY, the formats the old writers produced; each file is deleted after its row.
+49272f9, before the readers streamed; a revision, not a name like HEAD that moves), extracted
+from git into a temporary folder (the reader is core/io/pointio.py since issue 32, and was the
+flat core module pointio before). All read the same files: .pts with 9 significant digits and
+float32 binary PLY, the formats the old writers produced; each file is deleted after its row.
 Then, at --sizing points, the two ways to size the text reader's arrays: a first pass counting
 the lines (what the reader does) against geometric growth with a final shrink, by realloc
 (ndarray.resize) or by allocating and copying. Writes docs/benchmarks.md unless --no-doc.
@@ -44,7 +45,12 @@ WORKER = """
 import json, sys, importlib, time
 """ + HWM + """sys.path.insert(0, sys.argv[1])
 import numpy
-pointio = importlib.import_module(sys.argv[2])
+for name in sys.argv[2].split(","):  # the reader's module where that revision has it
+    try:
+        pointio = importlib.import_module(name)
+        break
+    except ImportError:
+        continue
 start = hwm()
 t0 = time.perf_counter()
 cloud = pointio.read_points(sys.argv[3])
@@ -156,7 +162,10 @@ def sizing(path: Path, count: int) -> list[list]:
 
 def rss(package_dir: Path, path: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", WORKER, str(package_dir),
-                           "blender_sdf_recon.core.io.pointio", str(path)],
+                           # the second is the module of revisions before issue 32
+                           "blender_sdf_recon.core.io.pointio,"
+                           "blender_sdf_recon.core.pointio",  # names-before-issue-32
+                           str(path)],
                           capture_output=True, text=True, check=True)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -165,7 +174,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--rss", type=int, nargs="*", default=[1_000_000, 5_000_000])
-    parser.add_argument("--before", nargs="*", default=["49272f9", "HEAD"])
+    parser.add_argument("--before", nargs="*", default=["49272f9"])
     parser.add_argument("--sizing", type=int, default=5_000_000, help="0: skip")
     parser.add_argument("--no-doc", action="store_true")
     args = parser.parse_args()

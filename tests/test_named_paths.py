@@ -100,6 +100,8 @@ def problems_in(path: Path) -> list[str]:
     text = path.read_text(encoding="utf-8", errors="replace")
     found = []
     for lineno, line in enumerate(text.splitlines(), 1):
+        if "names-before-issue-32" in line:  # a bench reading an older revision's package
+            continue
         for match in DOTTED.finditer(line):
             if match.group(0) in format_ids():
                 continue
