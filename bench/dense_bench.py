@@ -183,6 +183,12 @@ def main():
     source.add_argument("--mesh", help="another ground-truth mesh (.ply/.obj/.stl/.off)")
     parser.add_argument("--shape-resolution", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0, help="seed of the points")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="several clouds (seeds of the points): every row is run on each, "
+                             "the table gives the mean and spread over them, and each of our "
+                             "rows gets a verdict against each Open3D row from the paired "
+                             "differences: better or worse only beyond twice their standard "
+                             "error, a tie within it")
     parser.add_argument("--score-samples", type=int, default=1_000_000,
                         help="samples on each surface for Chamfer and NC")
     parser.add_argument("--repeat", type=int, default=1)
@@ -213,6 +219,23 @@ def main():
     tmp_ctx = tempfile.TemporaryDirectory(prefix="sdf_dense_")
     tmp = Path(ns.keep) if ns.keep else Path(tmp_ctx.name)
     tmp.mkdir(parents=True, exist_ok=True)
+    seeds = ns.seeds or [ns.seed]
+    by_seed = {}
+    for seed in seeds:
+        ns.seed = seed
+        by_seed[seed] = run_cloud(ns, gt, tmp, python, use_open3d, keep_mesh=seed == seeds[0])
+    ns.seed = seeds[0]
+    results = by_seed[seeds[0]]
+    if len(seeds) > 1:
+        write_spread(ns, gt_name, by_seed, use_open3d)
+        tmp_ctx.cleanup()
+        return
+    write_single(ns, gt, gt_name, results, use_open3d)
+    tmp_ctx.cleanup()
+
+
+def run_cloud(ns, gt, tmp, python, use_open3d, keep_mesh=True) -> list[dict]:
+    """Every row on the cloud of seed ``ns.seed``, scored."""
     t0 = time.perf_counter()
     points, normals = core.sample_surface(gt, ns.points, ns.seed)
     normals = normals.astype(np.float32)  # what the PLY holds, so both methods get the same
@@ -271,10 +294,13 @@ def main():
                   f"{100 * r['metrics']['near_mean_rel']:.5f} %, far area "
                   f"{100 * r['metrics']['far_area_share']:.2f} % (scored in "
                   f"{r['metrics']['score_seconds']:.0f} s)", flush=True)
-            if any("metrics" in done for done in results):
+            if not keep_mesh or any("metrics" in done for done in results):
                 del r["mesh"]  # only the first scored mesh is kept (the floor rescores it)
         results.append(r)
+    return results
 
+
+def write_single(ns, gt, gt_name, results, use_open3d) -> None:
     floors = []
     if not ns.no_floor:
         m = score(gt, gt, ns)
@@ -347,9 +373,92 @@ def main():
                                              "rows": dump, "floors": floors,
                                              "machine": machine()}, indent=1, default=float))
     if ns.doc:
-        update_doc(ns.doc, text + "\n\n" + caption)
+        update_doc(ns.doc, text + "\n\n" + caption,
+                   data={"rows": [{k: v for k, v in r.items() if k != "mesh"} for r in results],
+                         "floors": floors})
         print(f"\nwrote section {ns.doc!r} of docs/benchmarks.md")
-    tmp_ctx.cleanup()
+
+
+def _spread(values) -> tuple[float, float]:
+    values = np.asarray(values, dtype=float)
+    return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0
+
+
+def write_spread(ns, gt_name, by_seed, use_open3d) -> None:
+    """The table over several clouds: each row's mean ± standard deviation, and verdicts from
+    the paired differences (the same cloud under both methods)."""
+    seeds = list(by_seed)
+    names = [r["row"] for r in by_seed[seeds[0]]]
+
+    def values(name, get):
+        out = []
+        for seed in seeds:
+            r = next(x for x in by_seed[seed] if x["row"] == name)
+            if "error" in r:
+                return None
+            out.append(get(r))
+        return out
+
+    getters = {"wall": lambda r: r["wall"], "peak": lambda r: r["peak"] / 1e9,
+               "chamfer": lambda r: 100 * r["metrics"]["chamfer_l1_rel"],
+               "nc": lambda r: r["metrics"]["normal_consistency"],
+               "faces": lambda r: r["faces"]}
+    digits = {"wall": 1, "peak": 2, "chamfer": 5, "nc": 5, "faces": 0}
+    rows, data = [], {}
+    for name in names:
+        got = {k: values(name, g) for k, g in getters.items()}
+        if got["wall"] is None:
+            rows.append([name, "failed on a cloud", "", "", "", ""])
+            continue
+        data[name] = got
+        cells = []
+        for key in ("wall", "peak", "chamfer", "nc", "faces"):
+            mean, std = _spread(got[key])
+            cells.append(f"{mean:,.{digits[key]}f} ± {std:,.{digits[key]}f}")
+        rows.append([name, *cells])
+    text = table(["row", "wall s", "peak GB", "Chamfer %diag", "NC", "faces"], rows)
+    verdicts = []
+    ours = [n for n in names if n.startswith("ours") and n in data]
+    theirs = [n for n in names if n.startswith("Open3D") and n in data]
+    for a in ours:
+        for b in theirs:
+            row = [f"{a} vs {b}"]
+            for key, better in (("chamfer", -1), ("nc", 1)):
+                diff = np.subtract(data[a][key], data[b][key])
+                mean, std = _spread(diff)
+                err = std / np.sqrt(len(diff))
+                word = ("tie" if abs(mean) <= 2 * err
+                        else "better" if np.sign(mean) == better else "worse")
+                row += [f"{mean:+.5f} ± {err:.5f}", word]
+            speed = np.divide(data[b]["wall"], data[a]["wall"])
+            memory = np.divide(data[a]["peak"], data[b]["peak"])
+            row += [f"{np.mean(speed):.2f} ({np.min(speed):.2f}-{np.max(speed):.2f})",
+                    f"{np.mean(memory):.2f}"]
+            verdicts.append(row)
+    args_note = "; ".join(f"`{r['row']}` = `{r['args'] or '(defaults)'}`"
+                          for r in by_seed[seeds[0]] if "args" in r)
+    caption = (
+        f"{ns.points:,} points drawn area-uniformly on {gt_name} with exact face normals, "
+        f"{len(seeds)} clouds (point seeds {', '.join(map(str, seeds))}), every row run on each "
+        "as a fresh process; mean ± standard deviation over the clouds. Ours: `python -m "
+        f"blender_sdf_recon reconstruct --method poisson` with {args_note}"
+        + (". Open3D: `create_from_point_cloud_poisson(depth)` on the same points and normals, "
+           "its mesh scored whole" if use_open3d else "")
+        + f". Chamfer (% of the truth's diagonal) and NC from core.eval.metrics.evaluate with "
+        f"{ns.score_samples:,} samples on each surface. The verdicts compare the same clouds: "
+        "the mean paired difference ± its standard error, better or worse only where it "
+        "exceeds twice the standard error, otherwise a tie; × faster: Open3D's wall time over "
+        "ours, the mean over the clouds and its range.")
+    if verdicts:
+        text += "\n\n" + table(["comparison", "Chamfer %diag difference", "Chamfer",
+                                "NC difference", "NC", "× faster (range)", "× the memory"],
+                               verdicts)
+    text += "\n\n" + caption
+    print()
+    print(text)
+    if ns.doc:
+        update_doc(ns.doc, text, data={"seeds": seeds, "rows": data})
+        print(f"\nwrote section {ns.doc!r} of docs/benchmarks.md")
 
 
 if __name__ == "__main__":
