@@ -101,11 +101,6 @@ def code_hash(script=None) -> str:
     return digest.hexdigest()[:16]
 
 
-#: the code as this process found it when it started (a record made by a long run names the
-#: code that ran, not what the files hold when it ends)
-CODE_AT_START = None
-
-
 def file_hash(path) -> str:
     """sha256 (16 hex digits) of one input file."""
     import hashlib
@@ -146,7 +141,7 @@ def write_record(section: str, markdown: str, data=None) -> Path:
     """bench/results/<section>.json: what a doc section shows, as data (its tables, cell by
     cell, and the script's own ``data``), with the machine, the day, the command and the hash
     of the code that measured it. tests/test_citations.py ties the docs' quoted numbers to it."""
-    import json
+    from blender_sdf_recon.core.io import safeio
 
     RESULTS.mkdir(parents=True, exist_ok=True)
     record = {"section": section, "measured": time.strftime("%Y-%m-%d"), "machine": machine(),
@@ -155,9 +150,7 @@ def write_record(section: str, markdown: str, data=None) -> Path:
     if data is not None:
         record["data"] = data
     path = RESULTS / f"{section}.json"
-    tmp = path.with_suffix(".json.part")
-    tmp.write_text(json.dumps(record, indent=1, default=float) + "\n")
-    tmp.replace(path)
+    safeio.write_json(path, record, default=float)
     return path
 
 
@@ -175,7 +168,9 @@ def update_doc(section: str, markdown: str, data=None) -> None:
                       flags=re.S)
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    DOC.write_text(text)
+    from blender_sdf_recon.core.io import safeio
+
+    safeio.write_text(DOC, text)  # a killed bench leaves the old docs, not half of them
 
 
 class Timer:
@@ -249,4 +244,6 @@ def _entry_script():
         else None
 
 
+#: the code as this process found it when it started (a record made by a long run names the
+#: code that ran, not what the files hold when it ends)
 CODE_AT_START = code_hash(_entry_script())

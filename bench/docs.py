@@ -39,6 +39,8 @@ from dataclasses import dataclass
 
 from common import RESULTS, ROOT, code_hash, file_hash
 
+from blender_sdf_recon.core.io import safeio
+
 #: the files whose numbers are checked
 DOCS = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md"))]
 
@@ -134,22 +136,10 @@ def job_code(job: Job) -> str:
 
 
 def status(job: Job) -> str:
-    """'current', 'stale: …' or 'missing' for a job's records (files are checked by content
-    through the includes, not here)."""
+    """'current', 'stale: …' or 'missing' for a job's records; a command that writes files has
+    a record of its own (its name) with the files' hashes, which must still match."""
     current = job_code(job)
-    if not job.records:  # a command that writes files: its record says which, and their hashes
-        record = load_record(job.name)
-        if record is None:
-            return "missing"
-        if record.get("code") != current:
-            return f"stale: code {record.get('code')} (now {current})"
-        if record.get("command", [None])[1:] != job.command:
-            return "stale: command " + " ".join(record.get("command", [])[1:])
-        for name, digest in record.get("files", {}).items():
-            if not (ROOT / name).exists() or file_hash(ROOT / name) != digest:
-                return f"stale: {name} changed since the run"
-        return "current"
-    found = [load_record(s) for s in job.records]
+    found = [load_record(s) for s in job.records or (job.name,)]
     if any(r is None for r in found):
         return "missing"
     for r in found:
@@ -157,6 +147,9 @@ def status(job: Job) -> str:
             return f"stale: code {r.get('code')} (now {current})"
         if r.get("command", [None])[1:] != job.command:
             return "stale: command " + " ".join(r.get("command", [])[1:])
+        for name, digest in r.get("files", {}).items():
+            if not (ROOT / name).exists() or file_hash(ROOT / name) != digest:
+                return f"stale: {name} changed since the run"
     return "current"
 
 
@@ -181,7 +174,7 @@ def record_files(job: Job, code: str) -> None:
               "command": ["python", *job.command], "code": code,
               "files": {name: file_hash(ROOT / name) for name in job.files}}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{job.name}.json").write_text(json.dumps(record, indent=1) + "\n")
+    safeio.write_json(RESULTS / f"{job.name}.json", record)
 
 
 # ---- the docs
@@ -270,7 +263,7 @@ def write(docs=DOCS) -> list[str]:
         if STATUS.search(new):
             new = STATUS.sub(lambda _: status_block(), new)
         if new != text:
-            path.write_text(new)
+            safeio.write_text(path, new)
             changed.append(doc)
     return changed
 
