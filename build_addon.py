@@ -19,6 +19,10 @@ own CPU index, as PyPI's Linux torch is a CUDA build; Windows and macOS arm64: P
 without one is named in the build's output and in the zip's ``bundled_torch.json``, which the
 add-on's preferences read to say so; a platform with none gets no such zip. Every zip carries a
 pip wheel in ``vendor/`` (not installed by Blender) for the preferences' PyTorch installer.
+
+Every zip also bundles the readers of scanner formats (:data:`FORMATS`: laspy and lazrs for
+LAS/LAZ, pye57 for E57) wherever the registry has their wheels; the ones it lacks are named in
+the build's output and in ``bundled_formats.json``.
 """
 
 from __future__ import annotations
@@ -40,6 +44,13 @@ PACKAGE = ROOT / "blender_sdf_recon"
 #: numpy 1.24 of Blender 4.2/4.3 (1.16+ needs numpy.exceptions from numpy 1.25).
 BUNDLED = ["scipy==1.15.3", "scikit-image==0.26.0", "networkx==3.6.1", "pillow==13.0.0",
            "imageio==2.38.2", "tifffile==2026.3.3", "packaging==26.4", "lazy_loader==0.6"]
+
+#: the readers of scanner formats (LAS/LAZ: laspy + lazrs; E57: pye57 + pyquaternion), each
+#: bundled where the registry has a wheel for the platform and Python: a missing one is named
+#: in the build's output and in the zip's ``bundled_formats.json`` (the reader then says which
+#: format cannot be read there and why), never a build failure
+FORMATS = {"laspy": ["laspy==2.7.0"], "lazrs": ["lazrs==0.8.2"],
+           "pye57": ["pye57==0.4.19", "pyquaternion==0.9.9"]}
 
 #: Python versions of the supported Blenders -> their wheel ABI tag
 PYTHONS = {"3.11": "cp311", "3.13": "cp313"}
@@ -86,6 +97,32 @@ def download_wheels(platform: str, cache: Path) -> list[Path]:
     return sorted(by_name.values(), key=lambda w: w.name)
 
 
+def download_formats(platform: str, cache: Path) -> tuple[list[Path], dict]:
+    """The scanner-format readers' wheels for ``platform`` (:data:`FORMATS`), for every Python:
+    (wheels, {package: {python: why there is none}})."""
+    by_name: dict[str, Path] = {}
+    missing: dict = {}
+    for python, abi in PYTHONS.items():
+        for package, pins in FORMATS.items():
+            target = cache / platform / abi / "formats" / package
+            target.mkdir(parents=True, exist_ok=True)
+            none = target / "no-wheel.txt"
+            have = sorted(target.glob("*.whl"))
+            if len(have) < len(pins) and not none.exists():
+                proc = _pip_download(["--no-deps", *_target_args(platform, python, abi, False),
+                                      "--dest", str(target), *pins])
+                have = sorted(target.glob("*.whl"))
+                if proc.returncode != 0 or len(have) < len(pins):
+                    none.write_text(f"the registry has no {pins[0]} wheel for Python {python} "
+                                    f"on {platform}")
+            if none.exists():
+                missing.setdefault(package, {})[python] = none.read_text()
+                continue
+            for wheel in have:
+                by_name.setdefault(wheel.name, wheel)
+    return sorted(by_name.values(), key=lambda w: w.name), missing
+
+
 def _download(platform: str, python: str, abi: str, target: Path) -> list[Path]:
     target.mkdir(parents=True, exist_ok=True)
     have = sorted(target.glob("*.whl"))
@@ -120,9 +157,10 @@ def _pip_download(args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True)
 
 
-def _target_args(platform: str, python: str, abi: str) -> list[str]:
+def _target_args(platform: str, python: str, abi: str, torch: bool = True) -> list[str]:
     args = ["--python-version", python, "--implementation", "cp", "--abi", abi]
-    for tag in TORCH_PLATFORMS.get(platform, PLATFORMS[platform]):
+    for tag in (TORCH_PLATFORMS.get(platform, PLATFORMS[platform]) if torch
+                else PLATFORMS[platform]):
         args += ["--platform", tag]
     return args
 
@@ -253,6 +291,12 @@ def build(platform: str, out_dir: Path, cache: Path, with_torch: bool = False) -
     """One platform's zip; with ``with_torch`` the one that also carries PyTorch (None, and
     the reason printed, where the registry has no CPU wheel for any supported Python)."""
     wheels = download_wheels(platform, cache)
+    format_wheels, formats_missing = download_formats(platform, cache)
+    for package, pythons in formats_missing.items():
+        for python, reason in pythons.items():
+            print(f"[build] {platform}, Python {python}: {package} not bundled: {reason}",
+                  flush=True)
+    wheels = sorted(wheels + format_wheels, key=lambda w: w.name)
     pip_wheel = download_pip(cache)
     torch_note = None
     suffix = ""
@@ -284,6 +328,8 @@ def build(platform: str, out_dir: Path, cache: Path, with_torch: bool = False) -
                 zf.write(path, path.relative_to(PACKAGE).as_posix())
             if torch_note is not None:
                 zf.writestr("bundled_torch.json", json.dumps(torch_note, indent=1))
+            zf.writestr("bundled_formats.json", json.dumps(
+                {"packages": sorted(FORMATS), "missing": formats_missing}, indent=1))
             for wheel in wheels:  # wheels are zips already: store them
                 zf.write(wheel, f"wheels/{wheel.name}", compress_type=zipfile.ZIP_STORED)
             # not in the manifest: Blender must not install pip; the installer runs it

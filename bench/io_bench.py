@@ -163,6 +163,7 @@ def sizing(path: Path, count: int) -> list[list]:
 def rss(package_dir: Path, path: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", WORKER, str(package_dir),
                            # the second is the module of revisions before issue 32
+                           "blender_sdf_recon.core.io.readers,"
                            "blender_sdf_recon.core.io.pointio,"
                            "blender_sdf_recon.core.pointio",  # names-before-issue-32
                            str(path)],

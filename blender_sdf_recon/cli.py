@@ -131,11 +131,21 @@ def cmd_reconstruct(ns) -> int:
                         ("--save-model", getattr(own, "save_model", ""))], inputs)
     t0 = time.perf_counter()
     cloud = core.read_points(ns.input, require_normals=settings.normals != "estimate"
-                             and methods.get(settings.method).needs_normals)
+                             and methods.get(settings.method).needs_normals,
+                             attributes=settings.colour, classes=ns.classes)
     _print_warnings(cloud)
+    if cloud.info.get("note") and not ns.json:
+        print(f"read: {cloud.info['note']}")
     progress = core.Progress(echo=None if ns.quiet else _echo)
-    result = core.reconstruct(cloud.points, cloud.normals, settings, progress)
+    result = core.reconstruct(cloud.points, cloud.normals, settings, progress,
+                              attributes=cloud.attributes)
     core.write_mesh(out, result.mesh)
+    carried = result.stats.get("attributes", {}).get("carried", [])
+    if carried and not ns.json:
+        where = "vertex colours" if Path(out).suffix.lower() == ".obj" else "vertex properties"
+        lost = " (intensity is not written to OBJ)" if (
+            "intensity" in carried and Path(out).suffix.lower() == ".obj") else ""
+        print(f"attributes: {', '.join(carried)} carried onto the mesh as {where}{lost}")
     if result.stats.get("model_save_error"):
         print(f"warning: {result.stats['model_save_error']}; the mesh was written.",
               file=sys.stderr)
@@ -168,6 +178,8 @@ def cmd_reconstruct(ns) -> int:
                           "model_path": result.model_path, "seconds": total,
                           "normals": report, "cleaning": cleaning,
                           "warnings": result.warnings,
+                          "attributes": result.stats.get("attributes", {}),
+                          "input": cloud.info,
                           # the method's own report (a prior's fit residual...), if it has one
                           settings.method: {k: v for k, v in
                                             result.stats.get(settings.method, {}).items()
@@ -204,6 +216,18 @@ def cmd_remesh(ns) -> int:
     else:
         print(f"{out}: {result.summary()}")
     return 0
+
+
+def parse_classes(text: str) -> list[int]:
+    """``--classes 2,6``: LAS classification codes (0 to 255)."""
+    try:
+        codes = [int(t) for t in text.replace(" ", "").split(",") if t]
+    except ValueError:
+        codes = []
+    if not codes or not all(0 <= c <= 255 for c in codes):
+        raise argparse.ArgumentTypeError(f"{text!r}: give LAS classification codes 0 to 255 "
+                                         "separated by commas, e.g. 2,6")
+    return codes
 
 
 def parse_tau(text: str | None) -> tuple[float | None, float]:
@@ -362,8 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     rec = sub.add_parser("reconstruct", help="point cloud file -> mesh file",
-                         description="Reconstruct a mesh from a .pts/.xyz/.ply point cloud.")
-    rec.add_argument("input", help="point cloud: .pts/.xyz (x y z nx ny nz per line) or .ply")
+                         description="Reconstruct a mesh from a point cloud (.pts/.xyz/.ply, "
+                                     "LAS/LAZ, E57).")
+    rec.add_argument("input", help="point cloud: .pts/.xyz (x y z nx ny nz per line), .ply, "
+                                   ".las/.laz or .e57")
+    rec.add_argument("--classes", type=parse_classes, metavar="CODES",
+                     help="LAS/LAZ only: keep the points of these classification codes, e.g. "
+                          "2,6 (ground and buildings); default: every point")
     rec.add_argument("--out", "-o", required=True, help="output mesh, .ply or .obj")
     rec.add_argument("--blend", help="also save a .blend with the points and the result "
                                      "(needs bpy)")

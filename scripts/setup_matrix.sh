@@ -8,7 +8,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CACHE="${XDG_CACHE_HOME:-$HOME/.cache}/blender_sdf_recon/matrix"
-BUNDLED="scipy==1.15.3 scikit-image==0.26.0 pytest==9.2.0"
+BUNDLED="scipy==1.15.3 scikit-image==0.26.0 pytest==9.2.0 laspy==2.7.0 lazrs==0.8.2 pye57==0.4.19"
 mkdir -p "$CACHE" .venv
 LIST=.venv/blender_matrix.txt
 : > "$LIST.part"
@@ -53,7 +53,7 @@ grep -v '^\s*#' scripts/blender_matrix.txt | while read -r bpy_version py extra;
         # bpy first, then the pins, so the numpy of that Blender wins over bpy's own range
         pip_install "$venv" "bpy==$bpy_version"
         pip_install "$venv" $pins
-        "$venv/bin/python" -c "import bpy, numpy, scipy, skimage, pytest" \
+        "$venv/bin/python" -c "import bpy, numpy, scipy, skimage, pytest, laspy, lazrs, pye57" \
             || { echo "setup_matrix: the venv for bpy $bpy_version does not import" >&2; exit 1; }
         check_numpy "$venv" "$extra"
         touch "$venv/.done"

@@ -22,13 +22,13 @@ from .errors import (
 from .io.pointio import (
     PointCloud,
     read_mesh,
-    read_points,
     validate_cloud,
     write_mesh,
     write_points,
     write_points_ply,
     write_points_text,
 )
+from .io.readers import read_points
 from .meshing.grid import Grid, make_grid
 from .meshing.mesh import Mesh, MeshDistance, sample_surface
 from .progress import Progress

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import methods
+from .cloud import attributes as attrs
 from .cloud import clean
 from .errors import NoSurfaceError, SDFReconError
 from .io.pointio import validate_cloud
@@ -37,6 +38,8 @@ class ReconstructionResult:
     #: (after estimation or repair), in the input's coordinates
     points: np.ndarray | None = None
     normals: np.ndarray | None = None
+    #: the per-point attributes of those points (colour, intensity: core.cloud.attributes)
+    attributes: dict = field(default_factory=dict)
     #: the local origin the work ran around (``mesh.vertices`` already include it)
     origin: np.ndarray | None = None
     #: where the trained decoder was saved, if it was
@@ -149,12 +152,16 @@ def _provisional_grid(points: np.ndarray, settings):
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None,
                 settings: ReconstructionSettings | None = None,
-                progress: Progress | None = None) -> ReconstructionResult:
+                progress: Progress | None = None,
+                attributes: dict | None = None) -> ReconstructionResult:
     """Reconstruct a closed surface from oriented points.
 
     ``points`` (N, 3) and ``normals`` (N, 3) (outward; any length > 0; may be ``None`` when
     ``settings.normals == "estimate"``). Raises :class:`SDFReconError` subclasses for input the
     user can fix and :class:`~.errors.Cancelled` when ``progress`` was cancelled.
+    ``attributes``: per-point colour and intensity (a cloud's ``attributes``); with
+    ``settings.colour`` they are carried onto ``result.mesh.attributes`` for every method
+    (:func:`.attributes.transfer`; ``stats["attributes"]`` says what was carried).
 
     The cloud is cleaned first (:func:`.clean.clean`: duplicates merged, outliers dropped when
     ``settings.remove_outliers``) and every method works around a local origin, so
@@ -177,10 +184,12 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     t0 = time.perf_counter()
     need_normals = settings.normals == "given" and method.needs_normals
     cloud = validate_cloud(points, normals, require_normals=need_normals)
+    given = attrs.check(attributes, len(cloud.points)) if settings.colour else {}
     # the whole job's memory is estimated before any of it runs (and again on the real grid)
     budget.check_job(len(cloud.points), *_provisional_grid(cloud.points, settings))
     progress.update("cleaning", 0.0)
-    cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress)
+    cleaned = clean.clean(cloud.points, cloud.normals, settings.remove_outliers, progress,
+                          given)
     stats["cleaning"] = cleaned.report
     origin = cleaned.origin
     points, normals = cleaned.points, cleaned.normals
@@ -237,6 +246,18 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         timings["post"] = time.perf_counter() - t0
     if mesh.num_faces == 0:
         raise NoSurfaceError("no surface found: nothing is left of the surface.")
+    stats["attributes"] = {"carried": [n for n in attrs.NAMES if n in cleaned.attributes],
+                           "dropped": [] if settings.colour else
+                           [n for n in attrs.NAMES if attributes and attributes.get(n) is not None]}
+    if cleaned.attributes:
+        t0 = time.perf_counter()
+        progress.update("meshing", 0.95, detail=f"carrying {attrs.describe(cleaned.attributes)}")
+        spacing = cleaned.report.get("typical_spacing") or grid.spacing
+        mesh.attributes = attrs.transfer(points, cleaned.attributes, mesh.vertices, spacing,
+                                         progress=progress)
+        stats["attributes"].update(k=attrs.TRANSFER_K, spacing=float(spacing),
+                                   weighting="1/(d^2 + s^2), linear colour")
+        timings["attributes"] = time.perf_counter() - t0
     mesh.vertices += origin  # float64: the offset's digits are kept
     timings["total"] = time.perf_counter() - t_start
     progress.update("meshing", 1.0)
@@ -244,6 +265,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
                       "vertices": mesh.num_vertices})
     return ReconstructionResult(mesh=mesh, settings=settings, timings=timings, stats=stats,
                                 points=points + origin, normals=normals, origin=origin,
+                                attributes=cleaned.attributes,
                                 model_path=prepared.model_path, decoder=prepared.model)
 
 

@@ -92,6 +92,10 @@ class _Common:
         "outside its bounding box (the count is in the report). Off: every point is kept, and "
         "a bounding box dominated by a few far points is only warned about",
         label="Remove Outliers")
+    colour: bool = spec(True, "Carry the points' colour and intensity onto the mesh: each "
+                        "vertex gets the mean of its nearest points' values, weighted by "
+                        "1/(distance^2 + spacing^2), mixed in linear colour (off: a grey mesh)",
+                        label="Carry Colours")
     normal_neighbors: int = spec(8, "Neighbours used to estimate or repair normals", min=3,
                                  max=200, label="Normal Neighbours", advanced=True)
     seed: int = spec(0, "Random seed: the same input and seed give the same mesh on the CPU",

@@ -2,6 +2,7 @@
 extension Blender's own tools accept. These run in every Blender of the version matrix
 (tests/blender/test_matrix.py), with the tool and the Python of that Blender."""
 
+import json
 import os
 import subprocess
 import sys
@@ -45,6 +46,14 @@ def test_zip_layout_and_manifest(addon_zip):
     for tag in ("cp311", "cp313"):
         assert any(f"scipy-1.15.3-{tag}" in w for w in wheels), tag
         assert any(f"scikit_image-0.26.0-{tag}" in w for w in wheels), tag
+        formats = json.loads(zf.read("bundled_formats.json"))
+    # the scanner formats' readers, for both Pythons (Linux has every one of them)
+    for tag in ("cp311", "cp313"):
+        for name in ("lazrs-0.8.2", "pye57-0.4.19"):
+            assert any(f"{name}-{tag}" in w for w in wheels), (name, tag)
+    assert any("laspy-2.7.0-py3-none-any" in w for w in wheels)
+    assert any("pyquaternion-0.9.9" in w for w in wheels)
+    assert formats["missing"] == {} and "pye57" in formats["packages"]
     assert 'id = "blender_sdf_recon"' in manifest and 'blender_version_min = "4.2.0"' in manifest
     assert 'blender_version_max = "5.4.0"' in manifest
     assert 'platforms = ["linux-x64"]' in manifest
@@ -126,9 +135,34 @@ USE = PROFILE + textwrap.dedent("""
     bpy.ops.sdf_recon.import_pts(filepath={pts!r})
     bpy.ops.sdf_recon.reconstruct()
     obj = bpy.data.objects["bunny-1000_tangent"]
+    # the scanner formats, from the wheels the zip bundles: a coloured LAZ and a two-scan E57
+    # written by those packages, read by the installed add-on
+    import importlib
+    import numpy as np
+    import laspy, pye57
+    core = importlib.import_module(MOD + ".core")
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(500, 3))
+    las = laspy.LasData(laspy.LasHeader(point_format=7, version="1.4"))
+    las.header.offsets, las.header.scales = [512000.0, 4100000.0, 0.0], [0.001] * 3
+    las.x, las.y, las.z = xyz[:, 0] + 512000, xyz[:, 1] + 4100000, xyz[:, 2]
+    las.red = las.green = las.blue = np.full(500, 65535, dtype=np.uint16)
+    las.write({laz!r})
+    laz = core.read_points({laz!r}, require_normals=False)
+    e57 = pye57.E57({e57!r}, mode="w")
+    for shift in (0.0, 5.0):
+        e57.write_scan_raw({{"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1],
+                            "cartesianZ": xyz[:, 2]}}, translation=[shift, 0.0, 0.0])
+    e57.close()
+    scans = core.read_points({e57!r}, require_normals=False)
     print(json.dumps({{"faces": len(obj.data.polygons), "scipy": scipy.__file__,
                       "scipy_version": scipy.__version__, "skimage": skimage.__file__,
-                      "module": bpy.types.SDF_RECON_OT_reconstruct.__module__}}))
+                      "module": bpy.types.SDF_RECON_OT_reconstruct.__module__,
+                      "laspy": laspy.__file__, "pye57": pye57.__file__,
+                      "laz_points": len(laz), "laz_x0": float(laz.points[0, 0]),
+                      "x0": float(xyz[0, 0]) + 512000, "laz_white": float(laz.colors.min()),
+                      "e57_points": len(scans), "e57_mean_x": float(scans.points[:, 0].mean()),
+                      "mean_x": float(xyz[:, 0].mean())}}))
 """)
 
 
@@ -147,7 +181,7 @@ def test_installed_zip_runs_on_its_bundled_wheels(addon_zip, tmp_path):
     if not pts.exists():
         pytest.skip("shared data missing")
     args = {"profile": str(tmp_path / "profile"), "repo": str(ROOT), "zip": str(addon_zip),
-            "pts": str(pts)}
+            "pts": str(pts), "laz": str(tmp_path / "scan.laz"), "e57": str(tmp_path / "two.e57")}
     installed = _run(INSTALL.format(**args), tmp_path)
     assert "scipy" in installed["wheels"] and "skimage" in installed["wheels"]
     assert not any(w.startswith("numpy") for w in installed["wheels"])
@@ -157,3 +191,9 @@ def test_installed_zip_runs_on_its_bundled_wheels(addon_zip, tmp_path):
     assert used["scipy"].startswith(installed["site"]), used["scipy"]
     assert used["skimage"].startswith(installed["site"]), used["skimage"]
     assert used["scipy_version"] == "1.15.3"
+    for package in ("laspy", "pye57"):
+        assert used[package].startswith(installed["site"]), used[package]
+    assert used["laz_points"] == 500 and used["laz_white"] == 1.0
+    assert abs(used["laz_x0"] - used["x0"]) <= 0.0005  # the LAS grid is 1 mm
+    assert used["e57_points"] == 1000
+    assert abs(used["e57_mean_x"] - (used["mean_x"] + 2.5)) < 1e-9  # both poses applied

@@ -30,7 +30,7 @@ from conftest import ROOT
 PKG = "blender_sdf_recon"
 LAYERS = [
     (0, ["core.errors", "core.spec", "core.progress", "core.meshing.mesh"]),
-    (1, ["core.io", "core.runtime"]),
+    (1, ["core.io", "core.runtime", "core.cloud.attributes"]),
     (2, ["core.cloud.neighbors", "core.meshing.grid", "core.meshing.extract",
          "core.meshing"]),
     (3, ["core.cloud.clean", "core.cloud"]),
@@ -42,7 +42,7 @@ LAYERS = [
     (9, ["core.reconstruct"]),
     (10, ["core.eval.compare", "core.eval.report", "core"]),
     (11, ["blender"]),
-    (12, ["ui", "cli", "spaces_cli"]),
+    (12, ["ui", "cli", "spaces_cli", "batch"]),
     (13, ["", "__main__"]),
 ]
 

@@ -66,6 +66,9 @@ class Cleaned:
     #: points, which say whether the cloud is flat (one far point makes any cloud look like a
     #: line to a whole-cloud SVD); None when every point is an inlier
     inliers: np.ndarray | None = None
+    #: the per-point attributes (colour, intensity) of the cleaned points: merged duplicates
+    #: get their group's mean (:func:`.attributes.merge`), dropped outliers lose theirs
+    attributes: dict = field(default_factory=dict)
 
     def world(self, local: np.ndarray) -> np.ndarray:
         return np.asarray(local, dtype=np.float64) + self.origin
@@ -265,9 +268,13 @@ def outlier_mask(points, d, idx, progress=None):
 
 
 def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool = True,
-          progress=None) -> Cleaned:
+          progress=None, attributes: dict | None = None) -> Cleaned:
     """Local coordinates, duplicates merged, outliers removed (or, with ``remove_outliers``
-    off, a warning when they dominate the bounding box). See the module docstring."""
+    off, a warning when they dominate the bounding box). See the module docstring.
+    ``attributes``: per-point arrays (:mod:`.attributes`) that follow the points."""
+    from . import attributes as attrs
+
+    attributes = dict(attributes or {})
     points = np.asarray(points, dtype=np.float64)
     n_input = len(points)
     base = np.median(points, axis=0)  # robust: a point at 1e308 cannot move it
@@ -278,7 +285,7 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         lo, hi = local.min(axis=0), local.max(axis=0)
         centre = 0.5 * (lo + hi)
         report.update(outliers=0, detached=0, duplicates=0, points=n_input)
-        return Cleaned(local - centre, normals, base + centre, report)
+        return Cleaned(local - centre, normals, base + centre, report, attributes=attributes)
 
     d, idx = knn(local, K, progress, phase="cleaning" if progress is not None else None,
                  span=(0.0, 0.6))
@@ -290,11 +297,13 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         progress.update("cleaning", 0.6, detail="merging duplicates")
     local, normals, merged = merge_duplicates(local, normals, eps, d, idx, progress, labels)
     report.update(duplicates=int(merged), merge_distance=eps)
+    if merged and attributes:
+        attributes = attrs.merge(attributes, labels[0], len(local))
     if len(local) <= K:  # (nearly) all one point: nothing to judge outliers by
         lo, hi = local.min(axis=0), local.max(axis=0)
         centre = 0.5 * (lo + hi)
         report.update(outliers=0, detached=0, points=len(local))
-        return Cleaned(local - centre, normals, base + centre, report)
+        return Cleaned(local - centre, normals, base + centre, report, attributes=attributes)
     if merged:
         if progress is not None:
             progress.update("cleaning", 0.7, detail=f"neighbours after merging {merged:,}")
@@ -323,6 +332,7 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
         else:
             local = local[keep]
             normals = None if normals is None else normals[keep]
+            attributes = attrs.subset(attributes, keep)
             d = None
             report.update(outliers=int(sor.sum()), detached=int(detached.sum()))
             if kept > 0 and full > DOMINATED * kept:
@@ -344,7 +354,7 @@ def clean(points: np.ndarray, normals: np.ndarray | None, remove_outliers: bool 
     mean_d = None
     if d is not None and len(d) == len(local) and d.shape[1] == K and np.isfinite(d).all():
         mean_d = d.mean(axis=1)
-    return Cleaned(local - centre, normals, base + centre, report, mean_d, inliers)
+    return Cleaned(local - centre, normals, base + centre, report, mean_d, inliers, attributes)
 
 
 def _diagonal(points: np.ndarray) -> float:

@@ -40,7 +40,7 @@ from ..errors import InputFileError, MissingNormalsError
 from ..meshing.mesh import Mesh
 from .safeio import atomic_write, check_name_length, check_writable
 
-POINT_SUFFIXES = (".pts", ".xyz", ".txt", ".ply")
+POINT_SUFFIXES = (".pts", ".xyz", ".txt", ".ply", ".las", ".laz", ".e57")
 MESH_SUFFIXES = (".ply", ".obj")
 #: shown in messages about files without normals
 ESTIMATE_HINT = ("estimate them with --estimate-normals (CLI) or 'Estimate Normals' in the "
@@ -61,6 +61,11 @@ class PointCloud:
     #: what the reader noticed without refusing the file (a Leica count line that disagrees
     #: with the points present), for the user to read
     warnings: list = field(default_factory=list)
+    #: per-point attributes read with the points: ``"color"`` (N, 3) linear RGB float32 in
+    #: [0, 1] and ``"intensity"`` (N,) float32 as stored (see :mod:`..cloud.attributes`)
+    attributes: dict = field(default_factory=dict)
+    #: facts about the file for the report (E57: scans merged; LAS: classes kept...)
+    info: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -68,6 +73,15 @@ class PointCloud:
     @property
     def has_normals(self) -> bool:
         return self.normals is not None
+
+    @property
+    def colors(self) -> np.ndarray | None:
+        """(N, 3) linear RGB in [0, 1], or None."""
+        return self.attributes.get("color")
+
+    @property
+    def intensity(self) -> np.ndarray | None:
+        return self.attributes.get("intensity")
 
 
 # --------------------------------------------------------------------------------------------
@@ -425,10 +439,12 @@ def _data_line_numbers(p: Path, data: bytes, first_line: int) -> np.ndarray:
                        if _tokens(line)], dtype=np.int64)
 
 
-def read_points_text(path, require_normals: bool = True, progress=None) -> PointCloud:
+def read_points_text(path, require_normals: bool = True, progress=None,
+                     attributes: bool = True) -> PointCloud:
     """Read a ``.pts`` / ``.xyz`` text file: 6 columns (x y z nx ny nz), or without normals 3
     (x y z), or a scanner's 4 or 7 (x y z intensity [r g b], with or without a first line
-    holding the point count), whose positions are read when normals will be estimated."""
+    holding the point count), whose positions are read when normals will be estimated, with
+    their intensity and 8-bit sRGB colour when ``attributes``."""
     p, size = _check_path(path)
     with _open_text(p, size) as (fh, size):
         head = fh.read(min(size, CHUNK_BYTES))
@@ -436,7 +452,7 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
             raise nul_error(p, head, 1)
         lines_upper = _count_lines(fh, size, progress=progress)
         chunks = iter(_TextChunks(p, fh, size))
-        points = normals = None
+        points = normals = extra = None
         filled = 0
         columns = first_line = None
         skip_first_row = False
@@ -457,6 +473,8 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
                     points = np.empty((rows_upper, 3), dtype=np.float64)
                     if columns == 6:
                         normals = np.empty((rows_upper, 3), dtype=np.float64)
+                    elif columns in (4, 7) and attributes:
+                        extra = np.empty((rows_upper, columns - 3), dtype=np.float32)
                 else:
                     _diagnose(p, data, start_line, None)  # a bad line comes first
                     raise _column_error(p, columns, first_line, require_normals)
@@ -473,6 +491,8 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
             points[filled:filled + m] = rows[:, :3]
             if normals is not None:
                 normals[filled:filled + m] = rows[:, 3:6]
+            if extra is not None:
+                extra[filled:filled + m] = rows[:, 3:columns]
             filled += m
             if progress is not None:
                 progress.update("reading", offset / max(size, 1))
@@ -498,6 +518,14 @@ def read_points_text(path, require_normals: bool = True, progress=None) -> Point
         normals = None if normals is None else _shrink(normals, filled)
         cloud = validate_cloud(points, normals, p, line_of, require_normals=require_normals,
                                own=True)
+        if extra is not None:
+            from ..cloud import attributes as attrs
+
+            extra = _shrink(extra, filled)
+            cloud.attributes["intensity"] = np.ascontiguousarray(extra[:, 0])
+            if columns == 7:
+                cloud.attributes["color"] = attrs.colours_from_file(extra[:, 1:4], 255.0, p,
+                                                                    line_of)
         if declared is not None:
             note = _count_line_note(p, declared, first_line, filled)
             if note:
@@ -971,9 +999,13 @@ class _VertexArrays:
     normals (nx ny nz, else normal_x normal_y normal_z) into another, allocated once when the
     count is known, so that no column is held twice (the reader's ``want`` for 'vertex')."""
 
-    def __init__(self, normals: bool = True):
+    def __init__(self, normals: bool = True, attributes: bool = True):
         self.want_normals = normals
+        self.want_attributes = attributes
         self.points = self.normals = None
+        #: raw colour columns (N, 3) float32 with the stored type's full value, and intensity
+        self.colours = self.intensity = None
+        self.colour_dtype = None
 
     def columns(self, el: _PlyElement, rows: int) -> dict | None:
         """{property: a writable float64 column of ``rows``}, or None (lists, or no x y z:
@@ -988,7 +1020,32 @@ class _VertexArrays:
                 self.normals = np.empty((rows, 3), dtype=np.float64)
                 cols.update({name: self.normals[:, i] for i, name in enumerate(triple)})
                 break
+        if self.want_attributes:
+            types = dict(el.properties)
+            for triple in COLOUR_PROPS:
+                if names >= set(triple):
+                    self.colours = np.empty((rows, 3), dtype=np.float32)
+                    self.colour_dtype = types[triple[0]]
+                    cols.update({name: self.colours[:, i] for i, name in enumerate(triple)})
+                    break
+            for name in INTENSITY_PROPS:
+                if name in names:
+                    self.intensity = np.empty(rows, dtype=np.float32)
+                    cols[name] = self.intensity
+                    break
         return cols
+
+    def attributes(self, p: Path, line_of, unit: str) -> dict:
+        """The colour (decoded to linear) and intensity read, checked."""
+        from ..cloud import attributes as attrs
+
+        out = {}
+        if self.colours is not None:
+            scale = attrs.colour_scale(self.colour_dtype, self.colours)
+            out["color"] = attrs.colours_from_file(self.colours, scale, p, line_of, unit)
+        if self.intensity is not None:
+            out["intensity"] = self.intensity
+        return out
 
 
 def _destinations(keep, el: _PlyElement, rows: int) -> dict:
@@ -1037,6 +1094,12 @@ def _ply_vertices(p: Path, data: dict):
 
 
 _VERTEX_PROPS = ("x", "y", "z", "nx", "ny", "nz", "normal_x", "normal_y", "normal_z")
+#: PLY vertex colour spellings (first match wins): the common one, the short one, MeshLab's
+#: and Open3D's material names
+COLOUR_PROPS = (("red", "green", "blue"), ("r", "g", "b"),
+                ("diffuse_red", "diffuse_green", "diffuse_blue"))
+#: PLY vertex intensity spellings (CloudCompare writes scalar_Intensity)
+INTENSITY_PROPS = ("intensity", "scalar_intensity", "scalar_Intensity", "Intensity")
 
 
 def _triangulate(polys) -> np.ndarray:
@@ -1057,10 +1120,13 @@ def _triangulate(polys) -> np.ndarray:
     return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
 
 
-def read_points_ply(path, require_normals: bool = True, progress=None) -> PointCloud:
-    """Vertices of a PLY file (ASCII or binary) as a point cloud; faces and extras ignored."""
+def read_points_ply(path, require_normals: bool = True, progress=None,
+                    attributes: bool = True) -> PointCloud:
+    """Vertices of a PLY file (ASCII or binary) as a point cloud, with their colour
+    (``red green blue`` and the spellings in :data:`COLOUR_PROPS`; 8-bit, 16-bit or float)
+    and intensity when ``attributes``; faces and other properties ignored."""
     reader = _PlyReader(Path(path), progress, phase="reading")
-    vertices = _VertexArrays(normals=True)
+    vertices = _VertexArrays(normals=True, attributes=attributes)
     data = reader.read({"vertex": vertices})
     p = reader.path
     if vertices.points is not None:
@@ -1074,30 +1140,30 @@ def read_points_ply(path, require_normals: bool = True, progress=None) -> PointC
     if header.format == "ascii" and header.elements[0].name == "vertex":
         # one vertex per text line right after the header: name the file's real line
         offset = header.header_lines + 1
-        return validate_cloud(pts, normals, p, line_of=lambda rows: np.asarray(rows) + offset,
-                              require_normals=require_normals, own=True)
-    return validate_cloud(pts, normals, p, line_of=lambda rows: np.asarray(rows) + 1,
-                          require_normals=require_normals, unit="vertex", own=True)
+        line_of, unit = (lambda rows: np.asarray(rows) + offset), "line"
+    else:
+        line_of, unit = (lambda rows: np.asarray(rows) + 1), "vertex"
+    cloud = validate_cloud(pts, normals, p, line_of=line_of, require_normals=require_normals,
+                           unit=unit, own=True)
+    if vertices.points is not None:
+        cloud.attributes = vertices.attributes(p, line_of, unit)
+    return cloud
 
 
-def read_points(path, require_normals: bool = True, progress=None) -> PointCloud:
-    """Read a point cloud from ``.pts``, ``.xyz``, ``.txt`` or ``.ply``."""
-    _check_path(path)  # a missing file, a folder, a FIFO: said as such, whatever the suffix
-    suffix = Path(path).suffix.lower()
-    if suffix == ".ply":
-        return read_points_ply(path, require_normals, progress)
-    if suffix in (".pts", ".xyz", ".txt"):
-        return read_points_text(path, require_normals, progress)
-    raise InputFileError(path, f"unsupported file type '{suffix}'. Use .pts, .xyz or .ply.")
+def _vertex_record(points, normals, attributes) -> tuple[np.ndarray, list[str]]:
+    """A PLY vertex record array and its property lines: positions as ``double`` (exact),
+    normals as ``float``, colour as sRGB ``uchar red green blue`` (from the linear values),
+    intensity as ``float``."""
+    from ..cloud.attributes import to_srgb8
 
-
-def write_points_ply(path, points: np.ndarray, normals: np.ndarray | None = None,
-                     binary: bool = True) -> None:
-    """Write a PLY point cloud: positions as ``double`` (exact), normals as ``float``."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    attributes = attributes or {}
     fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
     if normals is not None:
         fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+    if attributes.get("color") is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if attributes.get("intensity") is not None:
+        fields += [("intensity", "f4")]
     rec = np.empty(len(points), dtype=np.dtype(fields).newbyteorder("="))
     for i, axis in enumerate("xyz"):
         rec[axis] = points[:, i]
@@ -1105,18 +1171,34 @@ def write_points_ply(path, points: np.ndarray, normals: np.ndarray | None = None
         normals = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
         for i, axis in enumerate(("nx", "ny", "nz")):
             rec[axis] = normals[:, i]
+    if attributes.get("color") is not None:
+        rgb = to_srgb8(np.asarray(attributes["color"]).reshape(-1, 3))
+        for i, name in enumerate(("red", "green", "blue")):
+            rec[name] = rgb[:, i]
+    if attributes.get("intensity") is not None:
+        rec["intensity"] = np.asarray(attributes["intensity"], dtype=np.float32)
+    ply_type = {"f8": "double", "f4": "float", "u1": "uchar"}
+    return rec, [f"property {ply_type[t]} {n}" for n, t in fields]
+
+
+def write_points_ply(path, points: np.ndarray, normals: np.ndarray | None = None,
+                     binary: bool = True, attributes: dict | None = None) -> None:
+    """Write a PLY point cloud: positions as ``double`` (exact), normals as ``float``, and the
+    ``attributes`` given (a cloud's: colour as sRGB ``uchar red green blue``, intensity as
+    ``float``)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    rec, properties = _vertex_record(points, normals, attributes)
     fmt = f"binary_{sys.byteorder}_endian" if binary else "ascii"
     header = ["ply", f"format {fmt} 1.0", "comment written by blender_sdf_recon",
-              f"element vertex {len(points)}"]
-    header += [f"property {'double' if t == 'f8' else 'float'} {n}" for n, t in fields]
-    header += ["end_header"]
+              f"element vertex {len(points)}", *properties, "end_header"]
     with atomic_write(path) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         if binary:
             fh.write(rec.tobytes())
         else:
-            np.savetxt(fh, np.column_stack([rec[n] for n, _ in fields]),
-                       fmt=["%.17g"] * 3 + ["%.9g"] * (len(fields) - 3))
+            formats = {"f8": "%.17g", "f4": "%.9g", "u1": "%d"}
+            np.savetxt(fh, np.column_stack([rec[n] for n in rec.dtype.names]),
+                       fmt=[formats[rec.dtype[n].str[1:]] for n in rec.dtype.names])
 
 
 def write_points(path, points: np.ndarray, normals: np.ndarray | None) -> None:
@@ -1187,33 +1269,31 @@ def _read_obj(p: Path):
     return np.asarray(verts, dtype=np.float64).reshape(-1, 3), _triangulate(polys)
 
 
-def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None) -> None:
+def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None,
+               attributes: bool = True) -> None:
     """Write ``.ply`` (binary, native byte order, vertex positions as ``double`` so that
     georeferenced coordinates keep every digit) or ``.obj`` (17 significant digits).
+
+    With ``attributes``, the mesh's vertex attributes go too: in PLY colour as sRGB ``uchar
+    red green blue`` and intensity as ``float``; in OBJ colour as the widely read extension
+    ``v x y z r g b`` (sRGB, 0 to 1: MeshLab, CloudCompare, Blender's importer), intensity
+    not at all (OBJ has no place for it).
 
     The file appears complete or not at all (:func:`.safeio.atomic_write`)."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in (".ply", ".obj"):
         raise InputFileError(p, f"unsupported output type '{suffix}'. Use .ply or .obj.")
+    carried = mesh.attributes if attributes else {}
     if suffix == ".ply":
         with atomic_write(p) as fh:
-            fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
-            if normals is not None:
-                fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+            v, properties = _vertex_record(mesh.vertices, normals, carried)
             header = ["ply", f"format binary_{sys.byteorder}_endian 1.0",
                       "comment written by blender_sdf_recon",
-                      f"element vertex {mesh.num_vertices}"]
-            header += [f"property {'double' if t == 'f8' else 'float'} {n}" for n, t in fields]
-            header += [f"element face {mesh.num_faces}", "property list uchar int vertex_indices",
-                       "end_header"]
+                      f"element vertex {mesh.num_vertices}", *properties,
+                      f"element face {mesh.num_faces}", "property list uchar int vertex_indices",
+                      "end_header"]
             fh.write(("\n".join(header) + "\n").encode("ascii"))
-            v = np.empty(mesh.num_vertices, dtype=np.dtype(fields).newbyteorder("="))
-            for i, axis in enumerate("xyz"):
-                v[axis] = mesh.vertices[:, i]
-            if normals is not None:
-                for i, axis in enumerate(("nx", "ny", "nz")):
-                    v[axis] = np.asarray(normals)[:, i]
             fh.write(v.tobytes())
             rec = np.empty(mesh.num_faces, dtype=[("n", "u1"), ("v", "i4", (3,))])
             rec["n"] = 3
@@ -1222,7 +1302,14 @@ def write_mesh(path, mesh: Mesh, normals: np.ndarray | None = None) -> None:
     else:
         with atomic_write(p, "w", newline="\n") as fh:
             fh.write("# written by blender_sdf_recon\n")
-            np.savetxt(fh, mesh.vertices, fmt="v %.17g %.17g %.17g")
+            if carried.get("color") is not None:
+                from ..cloud.attributes import linear_to_srgb
+
+                np.savetxt(fh, np.column_stack([mesh.vertices, linear_to_srgb(
+                    carried["color"]).astype(np.float64)]),
+                           fmt="v %.17g %.17g %.17g %.4f %.4f %.4f")
+            else:
+                np.savetxt(fh, mesh.vertices, fmt="v %.17g %.17g %.17g")
             if normals is not None:
                 np.savetxt(fh, normals, fmt="vn %.6g %.6g %.6g")
                 np.savetxt(fh, np.repeat(mesh.faces + 1, 2, axis=1), fmt="f %d//%d %d//%d %d//%d")

@@ -16,6 +16,9 @@ class Mesh:
     faces: np.ndarray
     #: free-form facts about how the mesh was made (timings, counts); copied to results
     info: dict = field(default_factory=dict)
+    #: per-vertex attributes carried from the points (core.cloud.attributes): "color" (V, 3)
+    #: linear RGB float32 in [0, 1], "intensity" (V,) float32
+    attributes: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64).reshape(-1, 3)

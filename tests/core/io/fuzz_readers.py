@@ -4,15 +4,16 @@
     python tests/core/io/fuzz_readers.py OUT_DIR --writers 200 --seed 0
 
 Valid files of every kind (.pts/.xyz text, ASCII and binary PLY clouds and meshes, OBJ meshes,
-.safetensors and .pt decoders, a DeepSDF space file) are mutated: bytes flipped, inserted,
-deleted, ranges repeated or cut off, numbers swapped for NaN, huge, negative or non-numeric
-tokens, header and list counts rewritten; half the .safetensors cases get a header that lies
-instead (tensor shapes whose byte count wraps or overflows, impossible dtypes and offsets,
-metadata of another kind or with absurd settings). Each case must either read (a valid cloud,
-mesh, decoder or space) or raise the project's error type; anything else is a failure, saved
-to OUT_DIR with its traceback. A case that runs longer than --per-case seconds ends the
-process (faulthandler), and the address space is capped so that an unbounded allocation is a
-MemoryError, i.e. a failure.
+LAS, LAZ and E57 scans, .safetensors and .pt decoders, a DeepSDF space file) are mutated: bytes
+flipped, inserted, deleted, ranges repeated or cut off, numbers swapped for NaN, huge, negative
+or non-numeric tokens, header and list counts rewritten; half the .safetensors cases get a
+header that lies instead (tensor shapes whose byte count wraps or overflows, impossible dtypes
+and offsets, metadata of another kind or with absurd settings), and most E57 cases are mutated
+inside their checksummed pages, which are then sealed again (:func:`mutate_e57`). Each case
+must either read (a valid cloud, mesh, decoder or space) or raise the project's error type;
+anything else is a failure, saved to OUT_DIR with its traceback. A case that runs longer than
+--per-case seconds ends the process (faulthandler), and the address space is capped so that an
+unbounded allocation is a MemoryError, i.e. a failure (or, inside lazrs, an abort).
 Writes OUT_DIR/summary.json: cases run per kind, outcomes, failures.
 
 ``--writers N`` fuzzes the writers instead (see :func:`writers`): N rounds of forked writers of
@@ -38,6 +39,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # lidar_files, the LAS/E57 writers
 
 TOKENS = [b"nan", b"-nan", b"inf", b"-inf", b"1e309", b"-1", b"0", b"-2147483648",
           b"4294967295", b"99999999999999999999", b"0x10", b"1,5", b"--", b"e", b".", b"+",
@@ -80,6 +82,30 @@ def seeds(tmp: Path) -> list[tuple[str, Path]]:
                   b"property list uchar int vertex_indices\nend_header\n"
                   b"0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n4 0 1 3 2\n")
     add("mesh", "a_mesh.ply", lambda f: f.write_bytes(ascii_mesh))
+    try:
+        from lidar_files import write_e57, write_las
+    except ImportError:  # laspy or pye57 missing: the LiDAR readers are not fuzzed
+        write_las = None
+    if write_las is not None:
+        rng = np.random.default_rng(0)
+        ints = np.round(p / 1e-4).astype(np.int64)
+        rgb = rng.integers(0, 256, (len(p), 3))
+        add("points", "f.las", lambda f: write_las(
+            f, ints, point_format=3, scales=(1e-4,) * 3, offsets=(5e5, 4e6, 0.0), rgb=rgb,
+            intensity=rng.integers(0, 65536, len(p)), classification=np.arange(len(p)) % 3))
+        add("points", "g.laz", lambda f: write_las(
+            f, ints, version="1.4", point_format=7, scales=(1e-4,) * 3, rgb=rgb * 257,
+            normals=n))
+        half = len(p) // 2
+        add("points", "h.e57", lambda f: write_e57(f, [
+            dict(xyz=p[:half], rgb=rgb[:half], intensity=np.ones(half), normals=n[:half],
+                 rotation=(0.5, 0.5, 0.5, 0.5), translation=(1.0, 2.0, 3.0)),
+            dict(xyz=p[half:], rgb=rgb[half:], intensity=np.ones(len(p) - half),
+                 normals=n[half:])]))
+        rae = np.column_stack([np.linalg.norm(p, axis=1), np.arctan2(p[:, 1], p[:, 0]),
+                               np.arcsin(p[:, 2] / np.linalg.norm(p, axis=1))])
+        add("points", "i.e57", lambda f: write_e57(f, [dict(
+            rae=rae, invalid=np.arange(len(p)) % 9 == 0, rgb=rgb, color_limits=(0, 255))]))
     try:
         import torch  # noqa: F401
 
@@ -194,6 +220,51 @@ def mutate(data: bytes, rng: random.Random) -> bytes:
                 data[:8] = struct.pack("<Q", rng.choice([0, 1, 2**63, len(data), 16 << 20,
                                                          rng.randrange(len(data) + 64)]))
     return bytes(data)
+
+
+E57_PAGE, E57_PAYLOAD = 1024, 1020
+_CRC32C = []
+for _byte in range(256):
+    for _ in range(8):
+        _byte = (_byte >> 1) ^ 0x82F63B78 if _byte & 1 else _byte >> 1
+    _CRC32C.append(_byte)
+
+
+def _crc32c(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc = _CRC32C[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def mutate_e57(data: bytes, rng: random.Random) -> bytes:
+    """An E57 file mutated *inside* its checksummed pages: libE57 refuses any page whose
+    CRC-32C fails, so plain byte mutations never reach its XML parser or its point decoder.
+    The logical bytes (each 1024-byte page less its checksum) are mutated, the XML section
+    (most cases: counts, limits, names, structure) or the binary sections, then paged again
+    with fresh checksums and the header's lengths updated."""
+    logical = bytearray(b"".join(data[i:i + E57_PAYLOAD] for i in range(0, len(data), E57_PAGE)))
+    if len(logical) < 48:
+        return mutate(data, rng)
+    xml_physical, xml_length = struct.unpack_from("<QQ", logical, 24)
+    xml_at = xml_physical - 4 * (xml_physical // E57_PAGE)
+    if not 48 <= xml_at <= xml_at + xml_length <= len(logical):
+        return mutate(data, rng)
+    if rng.random() < 0.7:
+        xml = mutate(bytes(logical[xml_at:xml_at + xml_length]), rng)
+        logical[xml_at:xml_at + xml_length] = xml
+        struct.pack_into("<Q", logical, 32, len(xml))
+    else:  # the binary sections, their length kept (the XML's offsets stay right)
+        body = mutate(bytes(logical[48:xml_at]), rng)[:xml_at - 48]
+        logical[48:xml_at] = body + bytes(xml_at - 48 - len(body))
+    logical += bytes(-len(logical) % E57_PAYLOAD)
+    pages = len(logical) // E57_PAYLOAD
+    struct.pack_into("<Q", logical, 16, pages * E57_PAGE)
+    out = bytearray()
+    for i in range(pages):
+        page = bytes(logical[i * E57_PAYLOAD:(i + 1) * E57_PAYLOAD])
+        out += page + struct.pack(">I", _crc32c(page))
+    return bytes(out)
 
 
 def read(kind: str, path: Path, case: int):
@@ -419,6 +490,8 @@ def main(argv=None) -> int:
             data = lie_in_header(data, rng)
             if rng.random() < 0.3:
                 data = mutate(data, rng)
+        elif seed_path.suffix == ".e57" and rng.random() < 0.7:
+            data = mutate_e57(data, rng)
         else:
             data = mutate(data, rng)
         path = out / f"case{seed_path.suffix}"
