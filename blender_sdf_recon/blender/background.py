@@ -9,13 +9,14 @@ done. Keeping this out of the operators lets scripts and tests drive exactly the
 
 from __future__ import annotations
 
+import queue
 import time
 
 import bpy
 
 from .. import core
 from ..core import jobs
-from ..core.errors import SDFReconError
+from ..core.errors import Cancelled, SDFReconError
 from ..core.eval.metrics import EVALUATION
 from . import pipeline
 
@@ -141,6 +142,107 @@ def reconstruction(obj, settings, hide_older: bool = True) -> BackgroundTask:
     return BackgroundTask(inputs.object_name, "reconstruct",
                           lambda progress: pipeline.run_job(inputs, progress),
                           lambda result: pipeline.finish_job(inputs, result))
+
+
+class BatchTask(BackgroundTask):
+    """Reconstruct Selected: one job (key :data:`pipeline.BATCH_KEY`) whose worker runs the
+    objects one after another. Each result is inserted on the main thread as its object
+    finishes (:meth:`step`, every modal tick), so a cancel keeps the objects finished so far;
+    :meth:`finish` ends the batch in every state and returns its summary."""
+
+    def __init__(self, items: list[pipeline.BatchItem]):
+        self.items = items
+        self.made: list = []
+        self.summary_dict: dict | None = None
+        self._finished = queue.SimpleQueue()
+        super().__init__(pipeline.BATCH_KEY, "Reconstruct Selected",
+                         lambda progress: pipeline.run_batch(self.items, progress,
+                                                             self._deliver),
+                         None)
+
+    def _deliver(self, index, result, error, seconds) -> None:
+        self._finished.put((index, result, error, seconds))
+
+    def _refuse_busy(self) -> None:
+        """An object whose own job runs (normals being estimated, a Reconstruct) fails here;
+        a second batch is refused as a whole."""
+        existing = jobs.get(self.key)
+        if existing is not None and existing.running:
+            raise jobs.busy_error(self.key)
+        for item in self.items:
+            job = jobs.get(item.object_name)
+            if item.inputs is not None and job is not None and job.running:
+                item.inputs, item.status = None, "failed"
+                item.error = str(jobs.busy_error(item.object_name))
+
+    def start(self) -> BatchTask:
+        self._refuse_busy()
+        return super().start()
+
+    def status_line(self) -> str:
+        _, state = self.job.progress.snapshot()
+        return f"SDF Recon {self.label}: {state.line()}"
+
+    def step(self) -> list:
+        """Insert the results finished since the last call (main thread); the new objects."""
+        made = []
+        while True:
+            try:
+                index, result, error, seconds = self._finished.get_nowait()
+            except queue.Empty:
+                break
+            obj = pipeline.finish_batch_item(self.items[index], result, error, seconds)
+            if obj is not None:
+                made.append(obj)
+        self.made += made
+        return made
+
+    def finish(self, scene=None) -> dict:
+        """After the worker ended (finished, cancelled or failed): insert what finished, note
+        what did not, keep the summary on ``scene`` (default: the context's) and return it."""
+        self.job.join(5.0)
+        self.step()
+        stopped = self.poll() == CANCELLED
+        left = pipeline.mark_unfinished(self.items, None if stopped else self.job.error)
+        jobs.forget(self.job)
+        # a cancel pressed as the last object finished stopped nothing
+        cancelled = stopped and left > 0
+        return self._summarise(scene, cancelled)
+
+    def _summarise(self, scene, cancelled: bool) -> dict:
+        self.summary_dict = pipeline.batch_summary_of(self.items, cancelled)
+        pipeline.store_batch_summary(scene if scene is not None else bpy.context.scene,
+                                     self.summary_dict)
+        return self.summary_dict
+
+    def run_blocking(self, progress, scene=None) -> dict:
+        """The whole batch on this thread (scripts, --background), each result inserted as
+        its object finishes; a cancel through ``progress`` keeps those. Returns the summary."""
+        self._refuse_busy()
+        cancelled = False
+        try:
+            pipeline.run_batch(self.items, progress, lambda *done: (self._deliver(*done),
+                                                                    self.step()))
+        except Cancelled:
+            cancelled = True
+        cancelled = pipeline.mark_unfinished(self.items) > 0 and cancelled
+        self._blocking_result = self._summarise(scene, cancelled)
+        return self._blocking_result
+
+    @property
+    def summary(self) -> str:
+        return self.summary_dict["headline"] if self.summary_dict else ""
+
+    @property
+    def warning(self) -> str:
+        return ""
+
+
+def batch_reconstruction(objs, settings, hide_older: bool = True, prepare=None) -> BatchTask:
+    """Reconstruct each of ``objs`` with its own copy of ``settings`` (``prepare(obj,
+    settings)`` may adjust it): numpy copies are taken now, on the main thread."""
+    return BatchTask(pipeline.batch_items(objs, settings, prepare=prepare,
+                                          hide_older=hide_older))
 
 
 def evaluation(obj, reference, label: str, samples=EVALUATION.samples,

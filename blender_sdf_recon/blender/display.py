@@ -8,6 +8,11 @@ The node group built here turns a mesh that contains only vertices (plus a
 
 * a point cloud (``Mesh to Points``), which is drawn in the viewport in object
   mode and renders as small spheres in Workbench and Cycles, and
+* with ``Show Colours`` (switched on at import for a cloud with colours), drawn with a
+  material whose Base Color is the points' ``Color`` attribute (``Mesh to Points`` carries
+  the mesh's point attributes onto the cloud), which Cycles and EEVEE render and material
+  preview shows. Workbench (solid mode) draws point clouds with their material's viewport
+  colour only: its "Attribute" colouring works on meshes, not on point clouds.
 * optionally (``Show Normals``) one short line segment per point along its
   ``normal`` attribute, built with ``Extrude Mesh`` in ``VERTICES`` mode.  The
   segments are mesh loose edges, so they are visible in the viewport.  Loose
@@ -26,6 +31,9 @@ GROUP_NAME = "SDF Recon Point Display"
 MODIFIER_NAME = "SDF Recon Display"
 MATERIAL_NAME = "SDF Recon Point Material"
 NORMAL_ATTRIBUTE = "normal"
+#: the FLOAT_COLOR point attribute holding a cloud's (linear) colours, as Blender names it
+COLOR_ATTRIBUTE = "Color"
+COLOR_MATERIAL_NAME = "SDF Recon Point Colour Material"
 
 DEFAULT_RADIUS = 0.005
 DEFAULT_NORMAL_LENGTH = 0.02
@@ -41,10 +49,11 @@ _INPUTS = (
     ("Normal Length", "NodeSocketFloat", DEFAULT_NORMAL_LENGTH, None, "DISTANCE"),
     ("Render Normals", "NodeSocketBool", False, None, None),
     ("Normal Radius", "NodeSocketFloat", DEFAULT_NORMAL_RADIUS, 0.0, "DISTANCE"),
+    ("Show Colours", "NodeSocketBool", False, None, None),
 )
 # Bumped whenever the layout of the generated tree changes, so stale groups in
 # old .blend files are rebuilt instead of silently reused.
-_GROUP_VERSION = 2
+_GROUP_VERSION = 3
 _VERSION_KEY = "sdf_recon_display_version"
 
 
@@ -71,6 +80,24 @@ def _ensure_material(name, color):
         tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
     bsdf.inputs["Base Color"].default_value = color
     bsdf.inputs["Roughness"].default_value = 0.6
+    return mat
+
+
+def attribute_color_material(name, attribute=COLOR_ATTRIBUTE, fallback=POINT_COLOR):
+    """A material whose Base Color is the geometry attribute ``attribute`` (meshes and point
+    clouds alike: an Attribute node of type Geometry), with ``fallback`` as its viewport
+    colour for Workbench's Material colouring."""
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = _ensure_material(name, fallback)
+    tree = compat.material_node_tree(mat)
+    bsdf = next(n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    attr = tree.nodes.new("ShaderNodeAttribute")
+    attr.attribute_type = "GEOMETRY"
+    attr.attribute_name = attribute
+    attr.location = (bsdf.location.x - 250, bsdf.location.y)
+    tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
     return mat
 
 
@@ -126,8 +153,14 @@ def _build_nodes(tree):
     links.new(gin["Geometry"], to_points.inputs["Mesh"])
     links.new(gin["Point Radius"], to_points.inputs["Radius"])
 
+    # a point cloud has one material (Set Material's selection cannot pick some points), so
+    # the choice is the modifier's Show Colours input, not a field
+    pick_mat = node("GeometryNodeSwitch", -150, 400, input_type="MATERIAL")
+    pick_mat.inputs["False"].default_value = _ensure_material(MATERIAL_NAME, POINT_COLOR)
+    pick_mat.inputs["True"].default_value = attribute_color_material(COLOR_MATERIAL_NAME)
+    links.new(gin["Show Colours"], pick_mat.inputs["Switch"])
     point_mat = node("GeometryNodeSetMaterial", 0, 250)
-    point_mat.inputs["Material"].default_value = _ensure_material(MATERIAL_NAME, POINT_COLOR)
+    links.new(pick_mat.outputs["Output"], point_mat.inputs["Material"])
     links.new(to_points.outputs["Points"], point_mat.inputs["Geometry"])
 
     # --- normals ----------------------------------------------------------
@@ -230,11 +263,12 @@ def _set_modifier_input(mod, tree, name, value):
 
 
 def add_point_display(obj, radius=None, show_normals=False, normal_length=None,
-                      render_normals=None, normal_radius=None):
+                      render_normals=None, normal_radius=None, show_colours=None):
     """Add (or reuse) the "SDF Recon Display" Nodes modifier on ``obj``.
 
     ``None`` keeps the group's default for that input (or the value already
-    set on a reused modifier).  Returns the modifier.
+    set on a reused modifier); ``show_colours=None`` switches colours on exactly when the
+    mesh has a :data:`COLOR_ATTRIBUTE`.  Returns the modifier.
     """
     if obj is None or obj.type != "MESH":
         raise TypeError("add_point_display expects a mesh object")
@@ -257,6 +291,9 @@ def add_point_display(obj, radius=None, show_normals=False, normal_length=None,
         _set_modifier_input(mod, tree, "Render Normals", bool(render_normals))
     if normal_radius is not None:
         _set_modifier_input(mod, tree, "Normal Radius", max(0.0, float(normal_radius)))
+    if show_colours is None:
+        show_colours = COLOR_ATTRIBUTE in obj.data.attributes
+    _set_modifier_input(mod, tree, "Show Colours", bool(show_colours))
 
     # ID-property writes do not tag the depsgraph by themselves.
     obj.update_tag()

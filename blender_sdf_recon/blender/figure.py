@@ -127,21 +127,23 @@ def error_legend(scale_rel: float) -> dict:
 
 def render_rows(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                 cell_size=400, caption_of=None, tables: bool = True,
-                legend: dict | None = None) -> FigureOutput:
+                legend: dict | None = None, point_colors=None) -> FigureOutput:
     """Build the Blender objects for ``rows``, render, clean up and write the tables: see
     :func:`render_rows_steps`."""
     return render.drain(render_rows_steps(rows, methods, out, engine, cell_size, caption_of,
-                                          tables, legend))
+                                          tables, legend, point_colors=point_colors))
 
 
 def render_rows_steps(rows: list[FigureRow], methods, out, engine="WORKBENCH",
                       cell_size=400, caption_of=None, tables: bool = True,
-                      legend: dict | None = None, render_cell=render.render_blocking):
+                      legend: dict | None = None, render_cell=render.render_blocking,
+                      point_colors=None):
     """Build the Blender objects for ``rows``, render, clean up, write the tables (unless
     ``tables`` is False). ``caption_of(metrics, seconds, faces)`` writes a result's caption
     (default :func:`caption`, which needs :func:`..core.eval.metrics.evaluate`'s keys). Results
     with colours in ``row.colors`` are drawn with them, and ``legend`` (:func:`error_legend`)
-    is drawn under the grid."""
+    is drawn under the grid. ``point_colors``: per row, (N, 4) colours of its input points
+    (or None: the points' material)."""
     caption_of = caption_of or caption
     out = Path(out)
     has_ref = any(r.reference is not None for r in rows)
@@ -156,15 +158,24 @@ def render_rows_steps(rows: list[FigureRow], methods, out, engine="WORKBENCH",
             # small spheres, which every engine renders the same way
             radius = objects.default_point_radius(row.points)
             shown = row.points
+            shown_colors = point_colors[r] if point_colors else None
+            if shown_colors is not None and len(shown_colors) != len(shown):
+                shown_colors = None
             if len(shown) > MAX_SHOWN_POINTS:  # 80 faces a point: keep the figure light
                 pick = np.random.default_rng(0).choice(len(shown), MAX_SHOWN_POINTS,
                                                        replace=False)
                 shown = shown[pick]
-            pts_obj = objects.insert_mesh(f"fig_points_{r}", spheres_at(shown, radius),
+                shown_colors = shown_colors[pick] if shown_colors is not None else None
+            balls = spheres_at(shown, radius)
+            pts_obj = objects.insert_mesh(f"fig_points_{r}", balls,
                                           collection=_holding(), validate=False)
             render.assign_material(pts_obj, render.points_material())
             made.append(pts_obj)
-            cells.append(render.Cell([pts_obj], f"{len(row.points):,} points"))
+            if shown_colors is not None:  # every ball's vertices get its point's colour
+                per_ball = balls.num_vertices // max(len(shown), 1)
+                render.add_vertex_colors(pts_obj, np.repeat(shown_colors, per_ball, axis=0))
+            cells.append(render.Cell([pts_obj], f"{len(row.points):,} points",
+                                     vertex_colors=shown_colors is not None))
             for method, mesh, seconds, m in row.results:
                 if mesh.num_faces == 0:
                     cells.append(render.Cell([], "no result"))
@@ -255,19 +266,21 @@ def _holding():
 
 
 def figure_from_objects(point_objs, result_objs, out, engine="WORKBENCH",
-                        cell_size=400) -> FigureOutput:
+                        cell_size=400, colours: bool = True) -> FigureOutput:
     """Render the comparison of objects already in the scene (world space; no reconstruction).
 
     Rows: the points objects; columns: each method found among ``result_objs`` whose record
     names that points object as its source. Metrics come from the results' records, and
     results evaluated with error colours are drawn with them, with the key under the grid.
+    Otherwise, with ``colours``, points and results that carry colours (their
+    :data:`objects.COLOR_ATTRIBUTE`) are drawn in them.
     """
     return render.drain(figure_from_objects_steps(point_objs, result_objs, out, engine,
-                                                  cell_size))
+                                                  cell_size, colours=colours))
 
 
 def figure_from_objects_steps(point_objs, result_objs, out, engine="WORKBENCH", cell_size=400,
-                              render_cell=render.render_blocking):
+                              render_cell=render.render_blocking, colours: bool = True):
     """:func:`figure_from_objects` as steps: yields (cells done, cells in all) between cells
     (and whatever ``render_cell`` yields while it renders), returns the FigureOutput; closing
     it part-way removes everything the figure made. The modal Render Comparison drives it
@@ -291,11 +304,15 @@ def figure_from_objects_steps(point_objs, result_objs, out, engine="WORKBENCH", 
         by_source.setdefault(rec.get("source_object"), {})[method] = (obj, rec)
     rows = []
     scales = set()
+    own_colors = []  # per row: {method: (V, 4)} of the results' own colours
+    point_colors = []
     for pobj in point_objs:
         pts, normals = objects.read_points(pobj, world=True)
         if normals is None:
             normals = np.zeros_like(pts)
         row = FigureRow(label=pobj.name, points=pts, normals=normals, up="z")
+        point_colors.append(_own_colors(pobj) if colours else None)
+        own_colors.append({})
         for method in methods:
             entry = by_source.get(pobj.name, {}).get(method)
             if entry is None:
@@ -310,16 +327,31 @@ def figure_from_objects_steps(point_objs, result_objs, out, engine="WORKBENCH", 
             if colors is not None:
                 row.colors[method] = colors
                 scales.add(round(float(rec["error_scale_rel"]), 12))
+            own = _own_colors(obj) if colours else None
+            if own is not None:
+                own_colors[-1][method] = own
         rows.append(row)
     # one key for the figure: its results were evaluated with the same τ (else none is drawn
-    # and each result is drawn with its material)
+    # and each result is drawn with its own colours, or its material)
     legend = error_legend(scales.pop()) if len(scales) == 1 else None
     if legend is None:
-        for row in rows:
+        for row, own in zip(rows, own_colors, strict=True):
             row.colors.clear()
+            row.colors.update(own)
     return (yield from render_rows_steps(rows, methods, out, engine=engine,
                                          cell_size=cell_size, legend=legend,
-                                         render_cell=render_cell))
+                                         render_cell=render_cell, point_colors=point_colors))
+
+
+def _own_colors(obj):
+    """(V, 4) colours an object carries (its points' colours, per vertex of its mesh), or
+    None."""
+    color = objects.read_attributes(obj).get("color")
+    if color is None:
+        return None
+    rgba = np.ones((len(color), 4), dtype=np.float32)
+    rgba[:, :3] = color
+    return rgba
 
 
 def _error_colors(obj, record):

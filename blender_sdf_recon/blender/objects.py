@@ -2,6 +2,11 @@
 
 Everything here runs on the main thread; bulk data goes through ``foreach_get``/``foreach_set``
 on attributes (no Python loop over vertices or faces).
+
+Per-point attributes (``core.cloud.attributes``: ``"color"`` linear RGB, ``"intensity"``) live
+on meshes as POINT attributes :data:`COLOR_ATTRIBUTE` (FLOAT_COLOR, the active and render
+colour, which Blender treats as linear, so the values go in unchanged) and
+:data:`INTENSITY_ATTRIBUTE` (FLOAT): :func:`write_attributes`, :func:`read_attributes`.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from ..core.meshing.mesh import Mesh
 from . import display
 
 NORMAL_ATTRIBUTE = "normal"
+COLOR_ATTRIBUTE = display.COLOR_ATTRIBUTE
+INTENSITY_ATTRIBUTE = "intensity"
 #: custom property marking an object made by the importer (value: source file)
 SOURCE_KEY = "sdf_recon_source"
 #: georeferenced clouds: the exact (float64) world position of the object's origin, and the
@@ -99,11 +106,67 @@ def all_or_nothing():
         raise
 
 
+def write_attributes(mesh, attributes: dict | None) -> list[str]:
+    """Store core per-point ``attributes`` on ``mesh`` (one value per vertex): colour as the
+    FLOAT_COLOR point attribute :data:`COLOR_ATTRIBUTE` (alpha 1), made the active and the
+    render colour, intensity as the FLOAT point attribute :data:`INTENSITY_ATTRIBUTE`.
+    Existing ones are replaced. Returns the names written."""
+    written = []
+    n = len(mesh.vertices)
+    color = (attributes or {}).get("color")
+    if color is not None:
+        rgb = np.asarray(color, dtype=np.float32).reshape(n, 3)
+        rgba = np.ones((n, 4), dtype=np.float32)
+        rgba[:, :3] = rgb
+        _remove_attribute(mesh, COLOR_ATTRIBUTE)
+        attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+        attr.data.foreach_set("color", rgba.ravel())
+        mesh.color_attributes.active_color = attr
+        names = [a.name for a in mesh.color_attributes]
+        mesh.color_attributes.render_color_index = names.index(COLOR_ATTRIBUTE)
+        written.append(COLOR_ATTRIBUTE)
+    intensity = (attributes or {}).get("intensity")
+    if intensity is not None:
+        _remove_attribute(mesh, INTENSITY_ATTRIBUTE)
+        attr = mesh.attributes.new(INTENSITY_ATTRIBUTE, "FLOAT", "POINT")
+        attr.data.foreach_set("value", np.asarray(intensity, dtype=np.float32).reshape(n))
+        written.append(INTENSITY_ATTRIBUTE)
+    return written
+
+
+def _remove_attribute(mesh, name: str) -> None:
+    attr = mesh.attributes.get(name)
+    if attr is not None:
+        mesh.attributes.remove(attr)
+
+
+def read_attributes(obj) -> dict:
+    """The core per-point attributes of a mesh object: ``"color"`` (N, 3) linear float32 from
+    its :data:`COLOR_ATTRIBUTE` and ``"intensity"`` (N,) float32 from
+    :data:`INTENSITY_ATTRIBUTE`, each only when it is there on the point domain (a colour
+    attribute on face corners, as a paint tool may make, is not a per-point colour)."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    out = {}
+    color = mesh.color_attributes.get(COLOR_ATTRIBUTE)
+    if color is not None and color.domain == "POINT":
+        buf = np.empty(n * 4, dtype=np.float32)
+        color.data.foreach_get("color", buf)  # BYTE_COLOR reads back as linear floats too
+        out["color"] = np.clip(buf.reshape(n, 4)[:, :3], 0.0, 1.0)
+    intensity = mesh.attributes.get(INTENSITY_ATTRIBUTE)
+    if intensity is not None and intensity.domain == "POINT" and intensity.data_type == "FLOAT":
+        buf = np.empty(n, dtype=np.float32)
+        intensity.data.foreach_get("value", buf)
+        out["intensity"] = buf
+    return out
+
+
 def create_points_object(name: str, points: np.ndarray, normals: np.ndarray | None,
                          collection=None, source: str | None = None,
-                         point_radius: float | None = None):
+                         point_radius: float | None = None, attributes: dict | None = None):
     """A mesh object with vertices only, normals in the FLOAT_VECTOR point attribute ``normal``,
-    and a geometry-nodes display so the points are visible (and render) in object mode.
+    colour and intensity from ``attributes`` (:func:`write_attributes`), and a geometry-nodes
+    display so the points are visible (and render, in their colours) in object mode.
 
     A cloud far from the world origin (georeferenced: x ~ 5e5, y ~ 4e6) is placed at the
     centre of its bounding box with local vertex coordinates, since Blender stores vertices in
@@ -123,6 +186,7 @@ def create_points_object(name: str, points: np.ndarray, normals: np.ndarray | No
             attr = mesh.attributes.new(NORMAL_ATTRIBUTE, "FLOAT_VECTOR", "POINT")
             attr.data.foreach_set("vector",
                                   np.ascontiguousarray(normals, dtype=np.float32).ravel())
+        write_attributes(mesh, attributes)
         mesh.update()
         obj = bpy.data.objects.new(name, mesh)
         place_at(obj, origin)
@@ -212,8 +276,9 @@ def read_mesh(obj, world: bool = True) -> Mesh:
 
 def insert_mesh(name: str, mesh: Mesh, matrix_world=None, collection=None, smooth: bool = True,
                 validate: bool = True, link: bool = True):
-    """Create an object holding ``mesh`` (bulk attribute writes, then ``validate``); linked to
-    ``collection`` (default: the active one) unless ``link`` is False."""
+    """Create an object holding ``mesh`` (bulk attribute writes, then ``validate``), with its
+    per-vertex ``mesh.attributes`` (:func:`write_attributes`); linked to ``collection``
+    (default: the active one) unless ``link`` is False."""
     verts = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
     faces = np.ascontiguousarray(mesh.faces, dtype=np.int32)
     me = bpy.data.meshes.new(name)
@@ -225,7 +290,11 @@ def insert_mesh(name: str, mesh: Mesh, matrix_world=None, collection=None, smoot
     me.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
     me.update(calc_edges=True)
     if validate:
+        # validate() may merge or drop vertices only in a broken mesh; attributes are
+        # written after it, and only while they still have one value per vertex
         me.validate(verbose=False)
+    if getattr(mesh, "attributes", None) and len(me.vertices) == len(verts):
+        write_attributes(me, mesh.attributes)
     if smooth:
         me.shade_smooth()
     obj = bpy.data.objects.new(name, me)

@@ -16,7 +16,7 @@ from ..core.errors import SDFReconError
 from ..core.progress import Progress
 from . import preferences, properties
 
-POINT_FILTER = "*.pts;*.xyz;*.txt;*.ply"
+POINT_FILTER = "*.pts;*.xyz;*.txt;*.ply;*.las;*.laz;*.e57"
 
 
 def target_object(context):
@@ -129,7 +129,8 @@ class SDF_RECON_OT_import_pts(bpy.types.Operator, ImportHelper):
 
 
 class SDF_RECON_OT_export_pts(bpy.types.Operator, ExportHelper):
-    """Export the active object's vertices and normals as x y z nx ny nz lines"""
+    """Export the active object's vertices and normals as x y z nx ny nz lines (a .ply also
+    holds its colours and intensity)"""
 
     bl_idname = "sdf_recon.export_pts"
     bl_label = "Export Point Cloud with Normals"
@@ -328,12 +329,9 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        method = methods.REGISTRY.get(context.scene.sdf_recon.method)
-        missing = preferences.missing_modules(method) if method is not None else []
-        if missing:
-            cure = (torchsetup.why_missing() if missing == ["PyTorch"] else
-                    f"{', '.join(missing)} is not installed in Blender's Python")
-            cls.poll_message_set(f"The {method.label} method needs {', '.join(missing)}. {cure}")
+        reason = method_unavailable(context)
+        if reason:
+            cls.poll_message_set(reason)
             return False
         return True
 
@@ -345,14 +343,127 @@ class SDF_RECON_OT_reconstruct(_ModalJob, bpy.types.Operator):
         else:
             obj = target_object(context)
         settings = scene_settings(context)
-        group = settings.group(settings.method) if settings.method in S.GROUPS else None
-        if obj is not None and group is not None and hasattr(group, "save_model"):
-            # a method that trains a model keeps it next to the .blend (re-mesh, reuse)
-            prefs = preferences.get(context)
-            group.save_model = pipeline.default_model_path(
-                obj.name, prefs.model_dir if prefs is not None else "")
+        if obj is not None:
+            keep_model_for(context, obj, settings)
         return background.reconstruction(obj, settings,
                                          hide_older=context.scene.sdf_recon.hide_older_results)
+
+
+def method_unavailable(context) -> str:
+    """Why the panel's method cannot run here (a module it needs is missing), else ''."""
+    method = methods.REGISTRY.get(context.scene.sdf_recon.method)
+    missing = preferences.missing_modules(method) if method is not None else []
+    if not missing:
+        return ""
+    cure = (torchsetup.why_missing() if missing == ["PyTorch"] else
+            f"{', '.join(missing)} is not installed in Blender's Python")
+    return f"The {method.label} method needs {', '.join(missing)}. {cure}"
+
+
+def keep_model_for(context, obj, settings) -> None:
+    """A method that trains a model keeps it next to the .blend (re-mesh, reuse): one file
+    per points object."""
+    group = settings.group(settings.method) if settings.method in S.GROUPS else None
+    if group is not None and hasattr(group, "save_model"):
+        prefs = preferences.get(context)
+        group.save_model = pipeline.default_model_path(
+            obj.name, prefs.model_dir if prefs is not None else "")
+
+
+def points_objects(context) -> list:
+    """The selected objects Reconstruct Selected runs on, by name: meshes (the test
+    :func:`target_object` makes) that are not themselves results of a reconstruction."""
+    return sorted((o for o in context.selected_objects
+                   if o.type == "MESH" and pipeline.RESULT_KEY not in o), key=lambda o: o.name)
+
+
+def batch_running() -> bool:
+    job = jobs.get(pipeline.BATCH_KEY)
+    return job is not None and job.running
+
+
+class SDF_RECON_OT_reconstruct_selected(_ModalJob, bpy.types.Operator):
+    """Reconstruct every selected point object with the panel's settings, one after another
+    in one background job (ESC cancels; the objects finished so far keep their results).
+    An object that fails does not stop the others; the report lists each"""
+
+    bl_idname = "sdf_recon.reconstruct_selected"
+    bl_label = "Reconstruct Selected"
+    bl_options = {"UNDO"}  # no REGISTER: a redo would rerun the work blocking
+
+    @classmethod
+    def poll(cls, context):
+        reason = method_unavailable(context)
+        if not reason and batch_running():
+            reason = "A Reconstruct Selected is running; wait for it or cancel it"
+        if not reason and not points_objects(context):
+            reason = "Select one or more point objects (results of a reconstruction do not count)"
+        if reason:
+            cls.poll_message_set(reason)
+            return False
+        return True
+
+    def make_task(self, context):
+        objs = points_objects(context)
+        if not objs:
+            raise SDFReconError("select one or more point objects first.")
+        return background.batch_reconstruction(
+            objs, scene_settings(context),
+            hide_older=context.scene.sdf_recon.hide_older_results,
+            prepare=lambda obj, settings: keep_model_for(context, obj, settings))
+
+    def execute(self, context):
+        """Blocking run (scripts and --background): prints progress in the background."""
+        try:
+            task = self.make_task(context)
+            task.run_blocking(Progress(echo=print if bpy.app.background else None),
+                              context.scene)
+        except SDFReconError as exc:
+            self._error(str(exc))
+            return {"CANCELLED"}
+        return self._end(context, task)
+
+    def modal(self, context, event):
+        task = self._task
+        if event.type == "ESC" and event.value == "PRESS":
+            task.request_cancel()  # the worker stops at its next check; keep polling
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if task.step():  # an object finished: its result goes in now
+            _redraw(context, viewport=True)
+        if task.changed():
+            if self._workspace is not None:
+                suffix = "  (cancelling…)" if task.job.progress.cancelled else \
+                    "  (ESC to cancel)"
+                self._workspace.status_text_set(task.status_line() + suffix)
+            _redraw(context)
+        if task.poll() == background.RUNNING:
+            return {"PASS_THROUGH"}
+        self._cleanup(context)
+        task.finish(context.scene)
+        return self._end(context, task)
+
+    def _end(self, context, task):
+        """One report line per object, then the headline (the status bar shows the last):
+        INFO when every object was done, WARNING when some failed or a cancel stopped the
+        rest, ERROR when none was done; FINISHED (one undo step) when any result was made."""
+        summary = task.summary_dict
+        for item in summary["items"]:
+            self.report({"INFO"} if item["status"] == "done" else {"WARNING"}, item["line"])
+        if summary["done"] == len(summary["items"]):
+            level = "INFO"
+        elif summary["done"] or summary["cancelled"]:
+            level = "WARNING"
+        else:
+            level = "ERROR"
+        self.report({level}, summary["headline"])
+        for obj in task.made:
+            try:
+                obj.select_set(True)  # beside their points: a Render Comparison takes both
+            except (ReferenceError, RuntimeError):
+                pass  # deleted, or its collection is excluded from the view layer
+        return {"FINISHED"} if task.made else {"CANCELLED"}
 
 
 class SDF_RECON_OT_remesh(_ModalJob, bpy.types.Operator):
@@ -527,7 +638,7 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
         points = [o for o in selected if o not in results]
         points += [bpy.data.objects[n] for n in sources if n in bpy.data.objects
                    and bpy.data.objects[n] not in points]
-        return points, results, path, st.figure_engine, st.figure_cell_size
+        return points, results, path, st.figure_engine, st.figure_cell_size, st.figure_colours
 
     def _done(self, out):
         image = bpy.data.images.load(str(out.png), check_existing=True)
@@ -538,10 +649,10 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
     def execute(self, context):
         from ..blender import figure
 
-        points, results, path, engine, cell_size = self._inputs(context)
+        points, results, path, engine, cell_size, colours = self._inputs(context)
         try:
             out = figure.figure_from_objects(points, results, path, engine=engine,
-                                             cell_size=cell_size)
+                                             cell_size=cell_size, colours=colours)
         except SDFReconError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -552,12 +663,12 @@ class SDF_RECON_OT_render_comparison(bpy.types.Operator):
             return self.execute(context)
         from ..blender import figure
 
-        points, results, path, engine, cell_size = self._inputs(context)
+        points, results, path, engine, cell_size, colours = self._inputs(context)
         if not points:
             self.report({"ERROR"}, "Select the point objects (and their results) to compare")
             return {"CANCELLED"}
         self._steps = figure.figure_from_objects_steps(points, results, path, engine=engine,
-                                                       cell_size=cell_size)
+                                                       cell_size=cell_size, colours=colours)
         FIGURE_JOB.update(done=0, total=0, cancel=False, path=path)
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -803,7 +914,7 @@ class SDF_RECON_FH_pts(bpy.types.FileHandler):
     bl_idname = "SDF_RECON_FH_pts"
     bl_label = "Point Cloud with Normals"
     bl_import_operator = "sdf_recon.import_pts"
-    bl_file_extensions = ".pts;.xyz;.ply"
+    bl_file_extensions = ".pts;.xyz;.ply;.las;.laz;.e57"
 
     @classmethod
     def poll_drop(cls, context):
@@ -811,6 +922,7 @@ class SDF_RECON_FH_pts(bpy.types.FileHandler):
 
 
 CLASSES = [SDF_RECON_OT_import_pts, SDF_RECON_OT_export_pts, SDF_RECON_OT_reconstruct,
+           SDF_RECON_OT_reconstruct_selected,
            SDF_RECON_OT_remesh, SDF_RECON_OT_estimate_normals, SDF_RECON_OT_repair_normals,
            SDF_RECON_OT_evaluate, SDF_RECON_OT_use_result_settings,
            SDF_RECON_OT_render_comparison, SDF_RECON_OT_cancel_comparison, SDF_RECON_OT_cancel,

@@ -10,7 +10,7 @@ from ..blender import pipeline, shapespace
 from ..core import jobs, methods
 from ..core import settings as S
 from . import operators, preferences, properties
-from .drawing import draw_job, job_lines  # noqa: F401  (job_lines: tests read it here)
+from .drawing import draw_job, job_lines, wrapped  # noqa: F401  (job_lines: tests read it)
 
 #: what fits the default sidebar width at the default UI scale, read off screenshots of
 #: Debian's Blender 4.3 under Xvfb (tests/blender/test_real_window.py): characters on a full-width
@@ -122,11 +122,20 @@ class SDF_RECON_PT_main(bpy.types.Panel):
         _draw_method(layout, st, advanced=False)
         layout.prop(st, "seed")
 
+        batch = jobs.get(pipeline.BATCH_KEY)
         job = jobs.get(obj.name) if obj is not None else None
-        if job is not None and job.running:
+        if batch is not None and batch.running:
+            draw_job(layout.column(), batch)
+        elif job is not None and job.running:
             draw_job(layout.column(), job)
         else:
-            layout.operator(operators.SDF_RECON_OT_reconstruct.bl_idname, icon="MESH_ICOSPHERE")
+            col = layout.column(align=True)
+            col.operator(operators.SDF_RECON_OT_reconstruct.bl_idname, icon="MESH_ICOSPHERE")
+            count = len(operators.points_objects(context))
+            if count > 1:
+                # its own line under Reconstruct: side by side, half the width would cut it
+                col.operator(operators.SDF_RECON_OT_reconstruct_selected.bl_idname,
+                             text=f"Reconstruct Selected ({count})", icon="MOD_ARRAY")
 
 
 def draw_missing(layout, missing: list[str]) -> None:
@@ -151,6 +160,29 @@ class _SubPanel:
         layout.use_property_split = True
         layout.use_property_decorate = False
         return layout
+
+
+#: the icon of an object's line in the Last Batch panel, by its outcome
+BATCH_ICONS = {"done": "CHECKMARK", "failed": "ERROR", "cancelled": "CANCEL",
+               "not started": "CANCEL"}
+
+
+class SDF_RECON_PT_batch(_SubPanel, bpy.types.Panel):
+    """The last Reconstruct Selected: one line per object, done (faces, seconds) or why not."""
+
+    bl_label = "Last Batch"
+
+    @classmethod
+    def poll(cls, context):
+        return pipeline.batch_summary(context.scene) is not None
+
+    def draw(self, context):
+        summary = pipeline.batch_summary(context.scene) or {}
+        col = self.layout.column(align=True)
+        col.label(text=summary.get("headline", ""))
+        for item in summary.get("items", []):
+            wrapped(col, item.get("line", ""), FULL_LINE_CHARS,
+                    icon=BATCH_ICONS.get(item.get("status"), "DOT"))
 
 
 class SDF_RECON_PT_advanced(_SubPanel, bpy.types.Panel):
@@ -187,6 +219,10 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
             col.label(text=f"Ran on {ran_on}")
         for line in cleaning_lines(rec.get("stats", {}).get("cleaning", {})):
             col.label(text=line)
+        carried = pipeline.carried_attributes(rec)
+        if carried:
+            names = " and ".join({"color": "colour"}.get(n, n) for n in carried)
+            col.label(text=f"Carried {names}", icon="COLOR")
         if rec.get("model_path"):
             row = layout.row(align=True)
             row.prop(context.scene.sdf_recon, "remesh_resolution", text="")
@@ -237,6 +273,7 @@ class SDF_RECON_PT_evaluate(_SubPanel, bpy.types.Panel):
         layout.prop(st, "figure_path")
         layout.prop(st, "figure_engine")
         layout.prop(st, "figure_cell_size")
+        layout.prop(st, "figure_colours")
         fig = operators.FIGURE_JOB
         if fig:
             col = layout.column(align=True)
@@ -352,5 +389,5 @@ class SDF_RECON_PT_space(_SubPanel, bpy.types.Panel):
             layout.label(text="Reconstruct with it: Method Prior", icon="INFO")
 
 
-CLASSES = [SDF_RECON_PT_main, SDF_RECON_PT_advanced, SDF_RECON_PT_result, SDF_RECON_PT_evaluate,
-           SDF_RECON_PT_space]
+CLASSES = [SDF_RECON_PT_main, SDF_RECON_PT_batch, SDF_RECON_PT_advanced, SDF_RECON_PT_result,
+           SDF_RECON_PT_evaluate, SDF_RECON_PT_space]

@@ -197,6 +197,10 @@ _top.update({
                                          ("CYCLES", "Cycles", "Path traced on the CPU")]),
     "figure_cell_size": IntProperty(name="Cell Size", default=400, min=64, max=2048,
                                     subtype="PIXEL"),
+    "figure_colours": BoolProperty(name="Colours", default=True,
+                                   description="Draw points and results that carry colours "
+                                               "in them (off: the plain materials). Error "
+                                               "colours from Evaluate come first"),
     "space_collection": StringProperty(
         name="Collection", subtype="DIR_PATH", **_PATH, default="",
         description="A shape collection folder (collection.json and its meshes): made from "

@@ -398,6 +398,11 @@ def steps():
     assert collection == [f"{name} results"]
     assert after_undo == {"objects": sorted([name, result_name]), "first_hidden": False}
 
+    # --- a coloured cloud: its colours on the points, carried onto the mesh, seen in the
+    # viewport (solid mode's Attribute colouring, which draws a mesh's colour attribute)
+    if CONFIG.get("coloured"):
+        yield from coloured_import(CONFIG["coloured"])
+
     # --- Remove PyTorch: the learned methods grey out again ---------------------------------
     # (an undo reloads the scene: references to its data taken before are dangling)
     st = bpy.context.scene.sdf_recon
@@ -446,6 +451,57 @@ def steps():
     screenshot("13_installed_from_index")
     LOG["ok"] = True
     record("done")
+
+
+def coloured_import(path):
+    """Import a coloured PLY (x y z, normals, red green blue, intensity), reconstruct it with
+    the tangent plane and show both in their colours; then put the viewport back."""
+    with in_view3d():
+        result = bpy.ops.sdf_recon.import_pts("EXEC_DEFAULT", True, filepath=path)
+    name = os.path.splitext(os.path.basename(path))[0]
+    obj = bpy.data.objects.get(name)
+    assert result == {"FINISHED"} and obj is not None, result
+    hidden_before = {o.name: o.hide_get() for o in bpy.context.view_layer.objects
+                     if o is not obj}
+    for other in bpy.context.view_layer.objects:
+        other.hide_set(other is not obj)
+    display = addon_module("blender.display")
+    compat = addon_module("blender.compat")
+    mod = obj.modifiers[display.MODIFIER_NAME]
+    show = display._input_items(mod.node_group)["Show Colours"].identifier
+    facts = {"point_colour": "Color" in obj.data.color_attributes,
+             "intensity": "intensity" in obj.data.attributes,
+             "show_colours": bool(compat.get_modifier_input(mod, show))}
+    st = bpy.context.scene.sdf_recon
+    st.method, st.resolution = "tangent", 64
+    st.points_object = obj
+    with in_view3d():
+        bpy.ops.sdf_recon.reconstruct("INVOKE_DEFAULT")
+    yield from wait_for(lambda: f"{name}_tangent" in bpy.data.objects, 120.0, poll=0.25)
+    mesh_obj = bpy.data.objects[f"{name}_tangent"]
+    obj.location.x -= 1.2 * max(obj.dimensions)  # side by side: the points, then the mesh
+    with in_view3d():
+        bpy.ops.object.select_all(action="SELECT")
+        bpy.ops.view3d.view_selected()
+    _, area, _ = view3d()
+    shading = area.spaces.active.shading
+    before = shading.color_type
+    shading.color_type = "VERTEX"  # "Attribute" in the header's menu
+    yield 1.5
+    screenshot("14_coloured")
+    pipeline = addon_module("blender.pipeline")
+    mat = mesh_obj.data.materials[0] if mesh_obj.data.materials else None
+    facts.update(mesh_colour="Color" in mesh_obj.data.color_attributes,
+                 mesh_vertices=len(mesh_obj.data.vertices),
+                 material=mat.name if mat else None,
+                 carried=pipeline.carried_attributes(pipeline.result_record(mesh_obj)))
+    shading.color_type = before
+    for o in (obj, mesh_obj):
+        o.hide_set(True)
+    for other_name, hidden in hidden_before.items():
+        if other_name in bpy.data.objects:
+            bpy.data.objects[other_name].hide_set(hidden)
+    record("coloured", **facts)
 
 
 GENERATOR = steps()

@@ -98,4 +98,43 @@ def test_blender_tests_pass_in(version, matrix_zip, tmp_path):
                     if v == version for p in extra)
     skipped = re.findall(r"SKIPPED \[\d+\] (\S+?):\d+: (.*)", output)
     for where, why in skipped:
+        # a venv without laspy cannot write the LAZ test file; test_colours_in brings one
+        if "laspy" in why and not _has(python, "laspy"):
+            continue
         assert not has_torch and "torch" in why, (where, why)
+
+
+def _has(python: str, module: str) -> bool:
+    proc = subprocess.run([python, "-c", f"import {module}"], capture_output=True, timeout=120)
+    return proc.returncode == 0
+
+
+@pytest.mark.skipif(INNER, reason="already inside a matrix run")
+@pytest.mark.parametrize("version", [v for v, _, _ in matrix_versions()])
+def test_colours_in(version, tmp_path):
+    """A coloured LAZ (written here, with this venv's laspy) imported in that Blender: its
+    colours on the points object, carried onto the tangent-plane mesh with its material,
+    drawn by Render Comparison and exported to PLY (tests/blender/test_blender_colour.py)."""
+    python = installed().get(version)
+    if python is None or not Path(python).exists():
+        unavailable(f"no venv for bpy {version}: run ./scripts/setup.sh --tests")
+    if not _has(python, "laspy") or not _has(python, "lazrs"):
+        unavailable(f"bpy {version}'s venv has no laspy/lazrs to read LAZ files: run "
+                    "./scripts/setup.sh --tests")
+    pytest.importorskip("laspy")
+    from test_blender_colour import sphere_points, write_laz
+
+    laz = write_laz(tmp_path / "ball.laz", sphere_points())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update({"SDF_RECON_MATRIX_INNER": "1", "SDF_RECON_REQUIRE_MATRIX": "0",
+                "SDF_RECON_COLOUR_LAZ": str(laz)})
+    proc = subprocess.run(
+        [python, "-m", "pytest", "-q", "-m", "blender", "-p", "no:cacheprovider",
+         "--basetemp", str(tmp_path / "inner"), "-rs", "tests/blender/test_blender_colour.py"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    output = proc.stdout[-6000:] + proc.stderr[-2000:]
+    print(f"bpy {version}:\n{output}")
+    assert proc.returncode == 0, output
+    summary = output.strip().splitlines()[-1]
+    assert int(re.search(r"(\d+) passed", summary).group(1)) >= 9, summary
+    assert "skipped" not in summary and "failed" not in summary, summary

@@ -65,6 +65,23 @@ def registry_wheel(python: str) -> Path:
 
 @pytest.mark.skipif(os.environ.get("SDF_RECON_MATRIX_INNER") == "1",
                     reason="inside a matrix run")
+def write_coloured_ply(path):
+    """A unit sphere of 2000 points with normals, colour (a smooth function of position) and
+    intensity, as a binary PLY: the chroot's Blender (Python 3.13) has no laspy for a LAZ, and
+    its normals spare the background estimation."""
+    import numpy as np
+
+    from blender_sdf_recon.core.io.pointio import write_points_ply
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(2000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    colour = np.clip(0.5 + 0.45 * p, 0.0, 1.0).astype(np.float32)
+    write_points_ply(path, p, p, binary=True,
+                     attributes={"color": colour, "intensity": (1000 * p[:, 2]).astype("f4")})
+    return path
+
+
 def test_a_person_in_a_real_blender_window(tmp_path_factory):
     root = chroot_root()
     # the chroot sees the host's /tmp at the same path, and nothing else of it
@@ -78,6 +95,7 @@ def test_a_person_in_a_real_blender_window(tmp_path_factory):
     reference = work / "bunny_gt.ply"
     shutil.copy(shared("bunny-1000.pts"), points)
     shutil.copy(shared("bunny_gt.ply"), reference)
+    coloured = write_coloured_ply(work / "ball-colour.ply")
     out = work / "out"
     out.mkdir()
     # what the person downloads for Install from File: the registry's torch for this Python
@@ -87,7 +105,7 @@ def test_a_person_in_a_real_blender_window(tmp_path_factory):
     config = work / "config.json"
     config.write_text(json.dumps({"zip": str(next(dist.glob("*.zip"))), "points": str(points),
                                   "reference": str(reference), "out": str(out),
-                                  "wheel": str(wheel),
+                                  "wheel": str(wheel), "coloured": str(coloured),
                                   # a step to quit after, to find what a step leaves behind
                                   "stop_after": os.environ.get("SDF_RECON_RW_STOP_AFTER")}))
     driver = work / "driver.py"
@@ -180,7 +198,13 @@ def test_a_person_in_a_real_blender_window(tmp_path_factory):
     table_rows = [r for r in steps["render comparison"]["table"].splitlines()
                   if r.startswith("| bunny-1000 |")]
     assert table_rows and "–" not in table_rows[0].split("|")[5], table_rows
-    for name in ("1_no_torch_panel", "2_preferences_no_torch", "3_installing_torch",
+    assert steps["coloured"] == {
+        "step": "coloured", "t": steps["coloured"]["t"], "point_colour": True,
+        "intensity": True, "show_colours": True, "mesh_colour": True,
+        "mesh_vertices": steps["coloured"]["mesh_vertices"],
+        "material": "SDF Recon Result Colour", "carried": ["color", "intensity"]}
+    assert steps["coloured"]["mesh_vertices"] > 500
+    for name in ("14_coloured", "1_no_torch_panel", "2_preferences_no_torch", "3_installing_torch",
                  "4_preferences_torch_installed", "5_imported_panel", "2_progress",
                  "6_cancelled", "7_result", "8_evaluated", "8_legend", "9_after_comparison",
                  "10_second_result", "11_removed", "12_cpu_index_unreachable",
