@@ -488,8 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--cell-size", type=int, default=320, help="figure pixels per cell")
     demo.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
     demo.set_defaults(func=cmd_demo)
-    from . import spaces_cli
+    from . import batch, spaces_cli
 
+    batch.add_parser(sub, add_settings_arguments, parse_classes, settings_from_args, _echo)
     spaces_cli.add_parsers(sub)
     return parser
 

@@ -210,6 +210,48 @@ def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
                                                                       "two.safetensors"]
 
 
+@pytest.mark.slow
+def test_space_train_across_two_nodes_under_torchrun(trained, tmp_path):
+    """Two "nodes" on this machine (two torchrun launchers, --nnodes 2, one process each, a
+    c10d rendezvous on localhost, as on two machines): one space file, from global rank 0,
+    the same loss as one process."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    coll_dir, _ = trained
+    args = ["space", "train", str(coll_dir), "--epochs", "3", "--latent-dim", "16",
+            "--hidden-dim", "96", "--num-layers", "4", "--skip-layer", "2",
+            "--samples-per-shape", "512", "--shapes-per-batch", "2", "--json", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    one = subprocess.run([sys.executable, "-m", "blender_sdf_recon", *args, "--out",
+                          str(tmp_path / "one.safetensors")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    nodes = []
+    for rank in (0, 1):
+        out = tmp_path / f"node{rank}"
+        out.mkdir()
+        nodes.append(subprocess.Popen(
+            [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2", "--node-rank",
+             str(rank), "--nproc-per-node", "1", "--rdzv-backend", "c10d", "--rdzv-endpoint",
+             f"127.0.0.1:{port}", "--rdzv-id", "sdf-two-nodes", "-m", "blender_sdf_recon",
+             *args, "--out", str(out / "space.safetensors")],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+    results = [p.communicate(timeout=300) for p in nodes]
+    assert one.returncode == 0, one.stderr[-2000:]
+    assert all(p.returncode == 0 for p in nodes), results[0][1][-3000:] + results[1][1][-3000:]
+    lines = [json.loads(x) for out, _ in results for x in out.splitlines() if x.startswith("{")]
+    assert len(lines) == 1 and lines[0]["world_size"] == 2  # only global rank 0 reports
+    single = json.loads(one.stdout.strip().splitlines()[-1])
+    assert lines[0]["final_loss"] == pytest.approx(single["final_loss"], rel=1e-4)
+    written = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("space.*"))
+    assert len(written) == 1, written  # one file, on the node of rank 0
+
+
 def test_specks_are_dropped_and_the_largest_piece_kept():
     from blender_sdf_recon.core.meshing.mesh import Mesh, icosphere
 
