@@ -12,8 +12,9 @@ A vertex that lies off the true surface by ``e`` is scored at its own position, 
 the transfer's, not the surface's.
 
 - **Validation**: the number of nearest points blended (``k``) is chosen on the rounded box
-  only (``--val-shape``), which is not among the reported shapes; the bench says whether the
-  package's ``TRANSFER_K`` is the one chosen there.
+  only (``--val-shape``), which is not among the reported shapes: the fewest neighbours whose
+  mean error is within :data:`STEP_MARGIN` of an 8-bit step of the best (the transfer's cost
+  grows with k); the bench says whether the package's ``TRANSFER_K`` is the one chosen.
 - **Test**: the bunny (the shipped ground truth), the torus and the stick figure
   (core.data.shapes), which no choice saw.
 - **Cost**: ``--dense-points`` points on the bunny, Poisson at its defaults, reconstructed
@@ -35,6 +36,9 @@ from blender_sdf_recon.core.data import shapes
 from blender_sdf_recon.core.io import meshio
 
 TEST_SHAPES = ("bunny", "torus", "thin_figure")
+#: k is the fewest neighbours whose mean validation error is within this many sRGB 8-bit steps
+#: of the best k's
+STEP_MARGIN = 0.1
 
 
 def reference(name: str) -> core.Mesh:
@@ -85,9 +89,12 @@ def choose_k(ns) -> tuple[int, list[list]]:
             rows.append([ns.val_shape, method, k, f"{err[0]:.4f}", f"{err[1]:.2f}"])
     by_k = {}
     for row in rows:
-        by_k.setdefault(row[2], []).append(float(row[3]))
-    best = min(by_k, key=lambda k: np.mean(by_k[k]))
-    return best, rows
+        by_k.setdefault(row[2], []).append(float(row[4]))
+    best = min(np.mean(v) for v in by_k.values())
+    # the fewest neighbours within STEP_MARGIN of an 8-bit step of the best: the transfer's
+    # cost grows with k, and a difference below a tenth of a step cannot be seen
+    chosen = min(k for k, v in by_k.items() if np.mean(v) <= best + STEP_MARGIN)
+    return chosen, rows
 
 
 def main():
@@ -150,7 +157,8 @@ def main():
     print(cost_md, flush=True)
     md = (f"Weighting: each vertex gets the mean of its k nearest points' linear colours, "
           f"weights 1/(d² + s²) (s: the cloud's typical spacing). k chosen on the "
-          f"validation shape ({ns.val_shape}): **{k}** (the package uses {attrs.TRANSFER_K}).\n\n"
+          f"validation shape ({ns.val_shape}): the fewest neighbours within {STEP_MARGIN} of "
+          f"an 8-bit step of the best: **{k}** (the package uses {attrs.TRANSFER_K}).\n\n"
           f"{val_md}\n\n{ns.points:,} points per shape, each method at its automatic "
           f"resolution (test shapes, never used for a choice):\n\n{acc_md}\n\nCost at "
           f"{ns.dense_points:,} points (bunny, one run each, same process):\n\n{cost_md}\n")

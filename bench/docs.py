@@ -102,6 +102,9 @@ JOBS = [
     Job("imnet", ["bench/imnet_bench.py"], ("imnet",), minutes=90),
     Job("compare", ["bench/compare_bench.py", "--doc"], ("compare",), minutes=90),
     Job("torch-bundle", ["bench/torch_bundle_bench.py"], ("torch-bundle",), minutes=30),
+    Job("lidar", ["bench/lidar_bench.py", "--points", "10000000"], ("lidar",), minutes=5),
+    Job("colour", ["bench/colour_bench.py", "--doc", "colour"], ("colour",), minutes=15),
+    Job("batch", ["bench/batch_bench.py", "--doc", "batch"], ("batch",), minutes=10),
 ]
 CHEAP_MINUTES = 10
 

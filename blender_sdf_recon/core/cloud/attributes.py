@@ -62,9 +62,21 @@ def colour_scale(dtype, values: np.ndarray | None = None) -> float:
     return float(np.iinfo(dt).max) if dt.kind in "iu" else 1.0
 
 
+_LUTS: dict = {}
+
+
+def _lut(scale: int) -> np.ndarray:
+    """Linear values of the sRGB codes 0..scale (8- or 16-bit), computed once."""
+    if scale not in _LUTS:
+        _LUTS[scale] = srgb_to_linear(np.arange(scale + 1, dtype=np.float32) / np.float32(scale))
+    return _LUTS[scale]
+
+
 def colours_from_file(raw: np.ndarray, scale: float, path=None, line_of=None,
-                      unit: str = "line") -> np.ndarray:
+                      unit: str = "line", integer: bool = False) -> np.ndarray:
     """(N, 3) stored sRGB values with full intensity ``scale`` -> (N, 3) linear float32.
+    ``integer``: the values are whole numbers (a file's 8- or 16-bit fields), decoded by a
+    lookup table (20 times faster than the curve: bench/lidar_bench.py).
 
     Raises :class:`~..errors.InputFileError` naming the first bad rows for values that are
     not finite or outside ``[0, scale]`` (a float colour of 3.7, an 8-bit field holding -1)."""
@@ -88,6 +100,8 @@ def colours_from_file(raw: np.ndarray, scale: float, path=None, line_of=None,
                              f"numbers ({what} {shown}). Fix those values, or read the file "
                              "without colours (--no-colour).",
                              line=int(lines[0]) if unit == "line" and path is not None else None)
+    if integer and scale in (255.0, 65535.0):
+        return _lut(int(scale))[values.astype(np.uint16)]
     return srgb_to_linear(values / np.float32(scale))
 
 

@@ -100,7 +100,8 @@ def _grow(arrays: list, rows: int) -> list:
     return arrays
 
 
-def _decode_colours(colours: np.ndarray, scale: float, p: Path) -> np.ndarray:
+def _decode_colours(colours: np.ndarray, scale: float, p: Path,
+                    integer: bool = False) -> np.ndarray:
     """Stored sRGB values (float32, full intensity ``scale``) decoded to linear in place, a
     block at a time; a value out of range is refused with colours_from_file's message about
     the whole cloud."""
@@ -113,7 +114,7 @@ def _decode_colours(colours: np.ndarray, scale: float, p: Path) -> np.ndarray:
                       and block.max(initial=0) <= scale * (1 + 1e-6))
         if not ok:  # the message counts every bad value: decode the whole cloud to raise it
             attrs.colours_from_file(colours, scale, p, unit="point")
-        block[...] = attrs.colours_from_file(block, scale, p, unit="point")
+        block[...] = attrs.colours_from_file(block, scale, p, unit="point", integer=integer)
     return colours
 
 
@@ -411,7 +412,7 @@ def read_las(path, require_normals: bool = True, progress=None, attributes: bool
         colours = _shrink(colours, filled)
         scale = attrs.colour_scale(np.uint16, colours)
         info["colour_bits"] = 8 if scale == 255 else 16
-        out["color"] = _decode_colours(colours, scale, p)
+        out["color"] = _decode_colours(colours, scale, p, integer=True)  # LAS: 16-bit fields
     if intensity is not None:
         out["intensity"] = _shrink(intensity, filled)
     return _finish(p, points, normals, require_normals, out, info)

@@ -1042,7 +1042,9 @@ class _VertexArrays:
         out = {}
         if self.colours is not None:
             scale = attrs.colour_scale(self.colour_dtype, self.colours)
-            out["color"] = attrs.colours_from_file(self.colours, scale, p, line_of, unit)
+            out["color"] = attrs.colours_from_file(
+                self.colours, scale, p, line_of, unit,
+                integer=np.dtype(self.colour_dtype).kind in "iu")
         if self.intensity is not None:
             out["intensity"] = self.intensity
         return out
