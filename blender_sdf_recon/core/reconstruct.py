@@ -233,8 +233,13 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
     timings.update(prepared.timings)
 
     t0 = time.perf_counter()
-    mesh, xstats = extract.extract_surface(field_fn, grid, adaptive=settings.adaptive,
-                                           progress=progress)
+    try:
+        mesh, xstats = extract.extract_surface(field_fn, grid, adaptive=settings.adaptive,
+                                               progress=progress)
+    except NoSurfaceError as exc:
+        if method.no_surface is None:
+            raise
+        raise NoSurfaceError(f"no surface found: {method.no_surface}") from exc
     timings["extract"] = time.perf_counter() - t0 - xstats.seconds_mc
     timings["marching_cubes"] = xstats.seconds_mc
     stats.update(xstats.as_dict())

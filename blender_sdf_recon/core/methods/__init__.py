@@ -104,6 +104,10 @@ class Method:
     #: named presets of the method's settings ({name: {field: value}}), with a ``preset``
     #: field in the settings; editing a value in the panel switches to "custom"
     presets: dict = field(default_factory=dict)
+    #: what a "no surface found" says for this method instead of the extraction's own advice
+    #: (normals and padding), where that advice would mislead (a learned field that never
+    #: reaches its level)
+    no_surface: str | None = None
 
     def missing(self) -> list[str]:
         """The required modules that cannot be imported here."""
@@ -119,13 +123,14 @@ CHOICES: list[tuple[str, str, str]] = []
 
 #: names a method id cannot take: the common settings' fields and methods, and the panel's
 #: own properties beside the method groups (``ui/properties.py``)
-RESERVED = {"method", "resolution", "padding", "adaptive", "normals", "remove_outliers",
+RESERVED = {"method", "resolution", "padding", "adaptive", "normals", "remove_outliers", "colour",
             "normal_neighbors", "seed", "max_memory_gb", "group", "to_dict", "to_json",
             "from_dict", "points_object", "reference_object", "show_advanced",
             "hide_older_results", "reference_kind", "sphere_center", "sphere_radius",
             "reference_file",
             "tau_percent", "metric_samples", "emd_samples", "figure_path", "figure_engine",
-            "figure_cell_size", "remesh_resolution", "space_collection", "space_file",
+            "figure_cell_size", "figure_colours", "remesh_resolution", "space_collection",
+            "space_file",
             "space_model", "space_preset", "space_epochs", "interp_from", "interp_to",
             "interp_steps", "interp_resolution"}
 

@@ -157,6 +157,13 @@ METHOD = Method(
                 "completes sparse and partial scans (needs torch and a space file)",
     settings=PriorSettings, prepare=prepare, memory=memory, requires=("torch",),
     needs_normals=False, grid=make_grid, check=check, exclusive=("space",),
+    no_surface=("the learned field never reaches its surface level inside the grid: the space "
+                "sees no shape of its kind in these points, whatever their normals. The space "
+                "may know too few shapes, or be trained too briefly, for one like this (a fast "
+                "preset on a few dozen shapes), or the cloud may not sit in the space's frame. "
+                "Check the fit residual (--json), try --frame space for a scan already in the "
+                "space's frame, or train the space on more shapes or longer (--preset "
+                "reference)."),
     phases={"cleaning": 0.02, "normals": 0.02, "loading": 0.03, "fitting": 0.6,
             "evaluating grid": 0.3, "meshing": 0.03},
 )

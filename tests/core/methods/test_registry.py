@@ -182,3 +182,29 @@ def test_the_panel_shows_a_registered_methods_settings(addon):
         methods.unregister("toy")
         blender_sdf_recon.register()
     assert not hasattr(bpy.context.scene.sdf_recon, "toy")
+
+
+def test_a_method_says_its_own_no_surface_advice():
+    """A learned field that never reaches its level gets the method's explanation, not the
+    extraction's "check the normals" (a prior whose model uses no normals, issue 35)."""
+    p = np.random.default_rng(0).normal(size=(500, 3))
+
+    def never(job):
+        return methods.Prepared(field=lambda q: (np.ones(len(q), np.float32), None))
+
+    plain = methods.register(_toy(prepare=never))
+    try:
+        with pytest.raises(core.NoSurfaceError, match="normals' orientation"):
+            core.reconstruct(p, p, core.ReconstructionSettings(method="toy", resolution=16))
+    finally:
+        methods.unregister("toy")
+    assert plain.no_surface is None
+    methods.register(_toy(prepare=never, no_surface="the toy field stays above its level."))
+    try:
+        with pytest.raises(core.NoSurfaceError) as err:
+            core.reconstruct(p, p, core.ReconstructionSettings(method="toy", resolution=16))
+        assert str(err.value) == "no surface found: the toy field stays above its level."
+    finally:
+        methods.unregister("toy")
+    prior = methods.get("prior").no_surface
+    assert "whatever their normals" in prior and "--frame space" in prior
