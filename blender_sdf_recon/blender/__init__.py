@@ -5,6 +5,7 @@ Scripts can use these directly (blocking)::
     from blender_sdf_recon import blender as sdf
     points = sdf.import_points("bunny.pts")
     result_obj, result = sdf.reconstruct_object(points, sdf.ReconstructionSettings())
+    items = sdf.reconstruct_objects([a, b, c], sdf.ReconstructionSettings())  # each in turn
 """
 
 from ..core.settings import ReconstructionSettings
@@ -15,6 +16,7 @@ from .pipeline import (
     import_points,
     job_inputs,
     reconstruct_object,
+    reconstruct_objects,
     remesh_object,
     result_record,
     run_job,
@@ -22,4 +24,5 @@ from .pipeline import (
 
 __all__ = ["ReconstructionSettings", "create_points_object", "insert_mesh", "read_mesh",
            "read_points", "set_normals", "export_points", "finish_job", "import_points",
-           "job_inputs", "reconstruct_object", "remesh_object", "result_record", "run_job"]
+           "job_inputs", "reconstruct_object", "reconstruct_objects", "remesh_object",
+           "result_record", "run_job"]

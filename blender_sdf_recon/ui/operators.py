@@ -212,6 +212,15 @@ class _ModalJob:
     def _error(self, message: str) -> None:
         self.report({"ERROR"}, message)
 
+    def _show_status(self, context, task) -> None:
+        """The status bar's line and the panel, redrawn only when the task's state changed."""
+        if task.changed():
+            if self._workspace is not None:
+                suffix = "  (cancelling…)" if task.job.progress.cancelled else \
+                    "  (ESC to cancel)"
+                self._workspace.status_text_set(task.status_line() + suffix)
+            _redraw(context)
+
     def _cancelled(self) -> None:
         self.report({"INFO"}, "Cancelled")
 
@@ -259,12 +268,7 @@ class _ModalJob:
         # is cheap (another operator's timer only makes the poll a little more frequent)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
-        if task.changed():
-            if self._workspace is not None:
-                suffix = "  (cancelling…)" if task.job.progress.cancelled else \
-                    "  (ESC to cancel)"
-                self._workspace.status_text_set(task.status_line() + suffix)
-            _redraw(context)
+        self._show_status(context, task)
         state = task.poll()
         if state == background.RUNNING:
             return {"PASS_THROUGH"}
@@ -432,12 +436,7 @@ class SDF_RECON_OT_reconstruct_selected(_ModalJob, bpy.types.Operator):
             return {"PASS_THROUGH"}
         if task.step():  # an object finished: its result goes in now
             _redraw(context, viewport=True)
-        if task.changed():
-            if self._workspace is not None:
-                suffix = "  (cancelling…)" if task.job.progress.cancelled else \
-                    "  (ESC to cancel)"
-                self._workspace.status_text_set(task.status_line() + suffix)
-            _redraw(context)
+        self._show_status(context, task)
         if task.poll() == background.RUNNING:
             return {"PASS_THROUGH"}
         self._cleanup(context)
