@@ -63,8 +63,6 @@ def registry_wheel(python: str) -> Path:
     return found[-1]
 
 
-@pytest.mark.skipif(os.environ.get("SDF_RECON_MATRIX_INNER") == "1",
-                    reason="inside a matrix run")
 def write_coloured_ply(path):
     """A unit sphere of 2000 points with normals, colour (a smooth function of position) and
     intensity, as a binary PLY: the chroot's Blender (Python 3.13) has no laspy for a LAZ, and
@@ -82,6 +80,8 @@ def write_coloured_ply(path):
     return path
 
 
+@pytest.mark.skipif(os.environ.get("SDF_RECON_MATRIX_INNER") == "1",
+                    reason="inside a matrix run")
 def test_a_person_in_a_real_blender_window(tmp_path_factory):
     root = chroot_root()
     # the chroot sees the host's /tmp at the same path, and nothing else of it

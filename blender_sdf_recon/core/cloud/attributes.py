@@ -15,7 +15,9 @@ are.
 :data:`TRANSFER_K` nearest input points, weights ``1 / (d**2 + s**2)`` where ``d`` is the
 distance to the point and ``s`` the cloud's typical spacing: nearer points count more, a
 vertex exactly on a point still blends with its neighbours (no division by zero, no speckle
-from one noisy point), and far points fade quadratically.
+from one noisy point), and far points fade quadratically. The search is approximate within
+:data:`TRANSFER_EPS` and looks :data:`TRANSFER_REACH` spacings far (what the step costs at
+1 M points: docs/benchmarks.md, *Colour*).
 """
 
 from __future__ import annotations
@@ -28,6 +30,14 @@ NAMES = ("color", "intensity")
 TRANSFER_K = 6
 #: mesh vertices queried at a time (bounds the (block, K) temporaries)
 TRANSFER_BLOCK = 1 << 18
+#: the neighbour search of the transfer is approximate: each neighbour found is within
+#: (1 + TRANSFER_EPS) of the true k-th nearest distance, and points farther than
+#: TRANSFER_REACH typical spacings are not looked for (a vertex with none that near gets its
+#: k nearest wherever they are). On 1 M points and 2.5 M vertices the query took 0.89 s
+#: instead of 1.43 s, the colours differing by far less than an 8-bit step
+#: (bench/colour_bench.py measures the result)
+TRANSFER_EPS = 0.3
+TRANSFER_REACH = 4.0
 
 
 def srgb_to_linear(values: np.ndarray) -> np.ndarray:
@@ -165,27 +175,37 @@ def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing
     if not attributes or len(vertices) == 0:
         return {}
     k = int(min(k, len(points)))
-    if tree is None:
-        tree = cKDTree(points)
-    s2 = max(float(spacing), 1e-12 * float(np.ptp(points, axis=0).max() or 1.0)) ** 2
+    if tree is None:  # built once, for queries only: the quicker build (0.17 s, not 0.35)
+        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    s = max(float(spacing), 1e-12 * float(np.ptp(points, axis=0).max() or 1.0))
+    s2 = s * s
     out = {name: np.empty((len(vertices),) + v.shape[1:], dtype=np.float32)
            for name, v in attributes.items()}
     for start in range(0, len(vertices), TRANSFER_BLOCK):
         if progress is not None:
             progress.check()
         block = vertices[start:start + TRANSFER_BLOCK]
-        d, idx = tree.query(block, k=k, workers=-1)
+        d, idx = tree.query(block, k=k, workers=-1, eps=TRANSFER_EPS,
+                            distance_upper_bound=TRANSFER_REACH * s)
         if k == 1:
             d, idx = d[:, None], idx[:, None]
+        far = ~np.isfinite(d[:, 0])
+        if far.any():  # nothing within reach (a surface the method made far from the points)
+            d_far, i_far = tree.query(block[far], k=k, workers=-1)
+            d[far], idx[far] = d_far.reshape(-1, k), i_far.reshape(-1, k)
+        missing = ~np.isfinite(d)  # fewer than k within reach: those slots weigh nothing
+        if missing.any():
+            idx[missing] = 0
         w = 1.0 / (d * d + s2)
         w /= w.sum(axis=1, keepdims=True)
         w = w.astype(np.float32)
         for name, value in attributes.items():
-            gathered = value[idx]  # (B, k) or (B, k, 3)
-            if gathered.ndim == 3:
-                out[name][start:start + len(block)] = np.einsum("bk,bkc->bc", w, gathered)
-            else:
-                out[name][start:start + len(block)] = np.einsum("bk,bk->b", w, gathered)
+            target = out[name][start:start + len(block)]
+            target[...] = 0.0
+            for j in range(k):  # slot by slot: no (block, k, 3) temporary
+                part = value[idx[:, j]]
+                part *= w[:, j, None] if part.ndim == 2 else w[:, j]
+                target += part
     if "color" in out:
         np.clip(out["color"], 0.0, 1.0, out=out["color"])
     return out
