@@ -349,6 +349,7 @@ def connect(scheduler: str | None, threads: int | None, memory_gb: float | None,
     cluster = LocalCluster(n_workers=1, threads_per_worker=threads, processes=True,
                            resources={"memory": memory}, dashboard_address=dashboard,
                            memory_limit=0, silence_logs=50)
+    cluster.has_dashboard = dashboard is not None  # (its link is formatted either way)
     return Client(cluster), cluster, memory
 
 
@@ -387,7 +388,7 @@ def run_batch(paths: list[Path], settings, argv: list[str], out: Path, *, classe
     if todo:
         client, cluster, capacity = connect(scheduler, threads, memory_gb, echo)
         try:
-            if echo and client.dashboard_link and cluster is not None:
+            if echo and cluster is not None and cluster.has_dashboard:
                 echo(f"batch: Dask dashboard at {client.dashboard_link}")
             _submit_all(client, todo, settings, argv, digest, capacity, item_memory_gb, retries,
                         item_timeout, rows, echo if show_progress else None, as_completed)
