@@ -36,6 +36,7 @@ def test_zip_layout_and_manifest(addon_zip):
     with zipfile.ZipFile(addon_zip) as zf:
         names = zf.namelist()
         manifest = zf.read("blender_manifest.toml").decode()
+        formats = json.loads(zf.read("bundled_formats.json"))
     assert "__init__.py" in names and "core/meshing/extract.py" in names
     assert not any("__pycache__" in n for n in names)
     wheels = [n for n in names if n.startswith("wheels/")]
@@ -46,7 +47,6 @@ def test_zip_layout_and_manifest(addon_zip):
     for tag in ("cp311", "cp313"):
         assert any(f"scipy-1.15.3-{tag}" in w for w in wheels), tag
         assert any(f"scikit_image-0.26.0-{tag}" in w for w in wheels), tag
-        formats = json.loads(zf.read("bundled_formats.json"))
     # the scanner formats' readers, for both Pythons (Linux has every one of them)
     for tag in ("cp311", "cp313"):
         for name in ("lazrs-0.8.2", "pye57-0.4.19"):
@@ -152,7 +152,7 @@ USE = PROFILE + textwrap.dedent("""
     e57 = pye57.E57({e57!r}, mode="w")
     for shift in (0.0, 5.0):
         e57.write_scan_raw({{"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1],
-                            "cartesianZ": xyz[:, 2]}}, translation=[shift, 0.0, 0.0])
+                            "cartesianZ": xyz[:, 2]}}, translation=np.array([shift, 0.0, 0.0]))
     e57.close()
     scans = core.read_points({e57!r}, require_normals=False)
     print(json.dumps({{"faces": len(obj.data.polygons), "scipy": scipy.__file__,

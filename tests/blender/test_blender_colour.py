@@ -108,11 +108,21 @@ def vertex_positions(obj) -> np.ndarray:
     return buf.reshape(-1, 3).astype(np.float64)
 
 
-def evaluated_cloud(bpy, obj):
-    """The point cloud the display modifier makes of ``obj`` (a depsgraph instance)."""
+def evaluated_cloud(bpy, obj) -> dict:
+    """What the point cloud the display modifier makes of ``obj`` holds: its point count,
+    attribute names and material (name, and whether an Attribute node reads "Color" into
+    its shader), read while the depsgraph instance is alive (an instance's object is valid
+    only during the iteration: kept beyond it, bpy 4.5 crashed on its materials)."""
     dg = bpy.context.evaluated_depsgraph_get()
-    return next(inst.object for inst in dg.object_instances
-                if inst.object.type == "POINTCLOUD" and inst.object.original == obj)
+    for inst in dg.object_instances:
+        if inst.object.type == "POINTCLOUD" and inst.object.original == obj:
+            data = inst.object.data
+            mat = data.materials[0]
+            reads = any(n.bl_idname == "ShaderNodeAttribute" and n.attribute_name == "Color"
+                        and n.outputs["Color"].is_linked for n in mat.node_tree.nodes)
+            return {"points": len(data.points), "attributes": set(data.attributes.keys()),
+                    "material": mat.name, "reads_colour": reads}
+    raise AssertionError(f"no point cloud made of {obj.name}")
 
 
 @pytest.mark.parametrize("kind", ["pts", "laz"])
@@ -147,12 +157,9 @@ def test_a_coloured_cloud_imports_with_its_colour_and_intensity(bpy_clean, tmp_p
     show = display._input_items(mod.node_group)["Show Colours"].identifier
     assert compat.get_modifier_input(mod, show)
     shown = evaluated_cloud(bpy, obj)
-    assert len(shown.data.points) == len(cloud.points)
-    assert "Color" in shown.data.attributes
-    assert shown.data.materials[0].name == display.COLOR_MATERIAL_NAME
-    nodes = shown.data.materials[0].node_tree.nodes
-    assert any(n.bl_idname == "ShaderNodeAttribute" and n.attribute_name == "Color"
-               and n.outputs["Color"].is_linked for n in nodes)
+    assert shown["points"] == len(cloud.points)
+    assert "Color" in shown["attributes"]
+    assert shown["material"] == display.COLOR_MATERIAL_NAME and shown["reads_colour"]
 
 
 def test_a_cloud_without_colours_looks_as_before(bpy_clean, tmp_path):
@@ -164,7 +171,7 @@ def test_a_cloud_without_colours_looks_as_before(bpy_clean, tmp_path):
     path.write_text("".join(f"{x} {y} {z} {x} {y} {z}\n" for x, y, z in p))
     obj = import_file(bpy, path)
     assert "Color" not in obj.data.attributes and "intensity" not in obj.data.attributes
-    assert evaluated_cloud(bpy, obj).data.materials[0].name == display.MATERIAL_NAME
+    assert evaluated_cloud(bpy, obj)["material"] == display.MATERIAL_NAME
 
 
 def _reconstruct(bpy, obj, colour=True, normals="given"):
