@@ -179,11 +179,9 @@ def test_space_train_refuses_a_folder_that_is_not_a_collection(tmp_path, capsys)
     assert "preset" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
-    """Two CPU processes (gloo): rank 0 writes the space and prints the summary; the loss
-    matches one process with the same global batch (the trajectory test is in
-    test_autodecoder.py)."""
+def _train_once(trained, tmp_path):
+    """The small training both torchrun tests compare with: its arguments, environment and
+    one process's run (tmp_path/one.safetensors)."""
     import os
     import subprocess
     import sys
@@ -196,6 +194,18 @@ def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
     one = subprocess.run([sys.executable, "-m", "blender_sdf_recon", *args, "--out",
                           str(tmp_path / "one.safetensors")], capture_output=True, text=True,
                          env=env, timeout=300)
+    return args, env, one
+
+
+@pytest.mark.slow
+def test_space_train_under_torchrun_writes_one_file(trained, tmp_path):
+    """Two CPU processes (gloo): rank 0 writes the space and prints the summary; the loss
+    matches one process with the same global batch (the trajectory test is in
+    test_autodecoder.py)."""
+    import subprocess
+    import sys
+
+    args, env, one = _train_once(trained, tmp_path)
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
                           "--nproc-per-node", "2", "--tee", "2",  # workers' stderr too
                           "-m", "blender_sdf_recon", *args, "--out",
@@ -215,19 +225,11 @@ def test_space_train_across_two_nodes_under_torchrun(trained, tmp_path):
     """Two "nodes" on this machine (two torchrun launchers, --nnodes 2, one process each, a
     c10d rendezvous on localhost, as on two machines): one space file, from global rank 0,
     the same loss as one process."""
-    import os
     import socket
     import subprocess
     import sys
 
-    coll_dir, _ = trained
-    args = ["space", "train", str(coll_dir), "--epochs", "3", "--latent-dim", "16",
-            "--hidden-dim", "96", "--num-layers", "4", "--skip-layer", "2",
-            "--samples-per-shape", "512", "--shapes-per-batch", "2", "--json", "--quiet"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    one = subprocess.run([sys.executable, "-m", "blender_sdf_recon", *args, "--out",
-                          str(tmp_path / "one.safetensors")], capture_output=True, text=True,
-                         env=env, timeout=300)
+    args, env, one = _train_once(trained, tmp_path)
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
