@@ -359,8 +359,6 @@ def run_batch(paths: list[Path], settings, argv: list[str], out: Path, *, classe
               retries: int = 1, item_timeout: float | None = None, echo=None,
               show_progress: bool = True) -> Outcome:
     """Reconstruct every path into ``out`` (see the module docstring); returns the table."""
-    from distributed import as_completed
-
     from .core.io import safeio
 
     out.mkdir(parents=True, exist_ok=True)
@@ -391,7 +389,7 @@ def run_batch(paths: list[Path], settings, argv: list[str], out: Path, *, classe
             if echo and cluster is not None and cluster.has_dashboard:
                 echo(f"batch: Dask dashboard at {client.dashboard_link}")
             _submit_all(client, todo, settings, argv, digest, capacity, item_memory_gb, retries,
-                        item_timeout, rows, echo if show_progress else None, as_completed)
+                        item_timeout, rows, echo if show_progress else None)
         finally:
             client.close()
             if cluster is not None:
@@ -407,7 +405,9 @@ def run_batch(paths: list[Path], settings, argv: list[str], out: Path, *, classe
 
 
 def _submit_all(client, todo, settings, argv, digest, capacity, item_memory_gb, retries,
-                item_timeout, rows, echo, as_completed):
+                item_timeout, rows, echo):
+    from distributed import as_completed
+
     futures = {}
     for item in todo:
         need = (int(item_memory_gb * 1024**3) if item_memory_gb

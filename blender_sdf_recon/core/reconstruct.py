@@ -251,9 +251,9 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
         timings["post"] = time.perf_counter() - t0
     if mesh.num_faces == 0:
         raise NoSurfaceError("no surface found: nothing is left of the surface.")
+    offered = [n for n in attrs.NAMES if (attributes or {}).get(n) is not None]
     stats["attributes"] = {"carried": [n for n in attrs.NAMES if n in cleaned.attributes],
-                           "dropped": [] if settings.colour else
-                           [n for n in attrs.NAMES if attributes and attributes.get(n) is not None]}
+                           "dropped": [] if settings.colour else offered}
     if cleaned.attributes:
         t0 = time.perf_counter()
         progress.update("meshing", 0.95, detail=f"carrying {attrs.describe(cleaned.attributes)}")
