@@ -33,9 +33,9 @@ TRANSFER_BLOCK = 1 << 18
 #: the neighbour search of the transfer is approximate: each neighbour found is within
 #: (1 + TRANSFER_EPS) of the true k-th nearest distance, and points farther than
 #: TRANSFER_REACH typical spacings are not looked for (a vertex with none that near gets its
-#: k nearest wherever they are). On 1 M points and 2.5 M vertices the query took 0.89 s
-#: instead of 1.43 s, the colours differing by far less than an 8-bit step
-#: (bench/colour_bench.py measures the result)
+#: k nearest wherever they are). A scratch run on 1 M points and 2.5 M vertices found the
+#: query quicker this way and the colours within one 8-bit step of the exact search; the
+#: whole step's cost and accuracy are what bench/colour_bench.py measures
 TRANSFER_EPS = 0.3
 TRANSFER_REACH = 4.0
 
@@ -175,7 +175,7 @@ def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing
     if not attributes or len(vertices) == 0:
         return {}
     k = int(min(k, len(points)))
-    if tree is None:  # built once, for queries only: the quicker build (0.17 s, not 0.35)
+    if tree is None:  # built once, for queries only: the quicker build
         tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
     s = max(float(spacing), 1e-12 * float(np.ptp(points, axis=0).max() or 1.0))
     s2 = s * s
