@@ -86,7 +86,7 @@ def colours_from_file(raw: np.ndarray, scale: float, path=None, line_of=None,
                       unit: str = "line", integer: bool = False) -> np.ndarray:
     """(N, 3) stored sRGB values with full intensity ``scale`` -> (N, 3) linear float32.
     ``integer``: the values are whole numbers (a file's 8- or 16-bit fields), decoded by a
-    lookup table (20 times faster than the curve: bench/lidar_bench.py).
+    lookup table (much quicker than the curve on 10 M points in a scratch run).
 
     Raises :class:`~..errors.InputFileError` naming the first bad rows for values that are
     not finite or outside ``[0, scale]`` (a float colour of 3.7, an 8-bit field holding -1)."""
