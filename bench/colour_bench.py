@@ -11,10 +11,12 @@ function at the vertices' own positions is reported (linear units, and in sRGB 8
 A vertex that lies off the true surface by ``e`` is scored at its own position, so the error is
 the transfer's, not the surface's.
 
-- **Validation**: the number of nearest points blended (``k``) is chosen on the rounded box
-  only (``--val-shape``), which is not among the reported shapes: the fewest neighbours whose
-  mean error is within :data:`STEP_MARGIN` of an 8-bit step of the best (the transfer's cost
-  grows with k); the bench says whether the package's ``TRANSFER_K`` is the one chosen.
+- **Validation**: the number of nearest points blended (``k``) and the search's tolerance
+  (``eps``) are chosen on the rounded box only (``--val-shape``), which is not among the
+  reported shapes: the fewest neighbours, then the loosest search, whose mean error is within
+  :data:`STEP_MARGIN` of an 8-bit step of the best exact search (the transfer's cost grows with
+  k and falls with eps); the bench says whether the package's ``TRANSFER_K`` and
+  ``TRANSFER_EPS`` are the ones chosen.
 - **Test**: the bunny (the shipped ground truth), the torus and the stick figure
   (core.data.shapes), which no choice saw.
 - **Cost**: ``--dense-points`` points on the bunny, Poisson at its defaults, reconstructed
@@ -74,27 +76,40 @@ def settings_for(method: str) -> core.ReconstructionSettings:
     return core.ReconstructionSettings(method=method)
 
 
-def choose_k(ns) -> tuple[int, list[list]]:
+def choose_transfer(ns) -> tuple[int, float, list[list]]:
+    """k, then the search tolerance eps, on the validation shape: the fewest neighbours, then
+    the loosest search, whose mean error (over tangent and Poisson) stays within
+    STEP_MARGIN of an 8-bit step of the best k's exact search."""
     pts, nrm, lo, hi = cloud_of(ns.val_shape, ns.points, seed=100)
     colours = truth(pts, lo, hi)
+    results = [core.reconstruct(pts, nrm, settings_for(m), attributes={"color": colours})
+               for m in ("tangent", "poisson")]
     rows = []
-    for method in ("tangent", "poisson"):
-        result = core.reconstruct(pts, nrm, settings_for(method), attributes={"color": colours})
-        local = result.mesh.vertices - result.origin
-        spacing = result.stats["attributes"]["spacing"]
-        for k in (1, 3, 6, 12, 24):
+
+    def score(k, eps) -> float:
+        errors = []
+        for method, result in zip(("tangent", "poisson"), results, strict=True):
+            local = result.mesh.vertices - result.origin
+            spacing = result.stats["attributes"]["spacing"]
             result.mesh.attributes = attrs.transfer(result.points - result.origin,
-                                                    result.attributes, local, spacing, k=k)
+                                                    result.attributes, local, spacing, k=k,
+                                                    eps=eps)
             err = colour_error(result, lo, hi)
-            rows.append([ns.val_shape, method, k, f"{err[0]:.4f}", f"{err[1]:.2f}"])
-    by_k = {}
-    for row in rows:
-        by_k.setdefault(row[2], []).append(float(row[4]))
-    best = min(np.mean(v) for v in by_k.values())
-    # the fewest neighbours within STEP_MARGIN of an 8-bit step of the best: the transfer's
-    # cost grows with k, and a difference below a tenth of a step cannot be seen
-    chosen = min(k for k, v in by_k.items() if np.mean(v) <= best + STEP_MARGIN)
-    return chosen, rows
+            rows.append([ns.val_shape, method, k, f"{eps:g}", f"{err[0]:.4f}", f"{err[1]:.2f}"])
+            errors.append(err[1])
+        return float(np.mean(errors))
+
+    exact = {k: score(k, 0.0) for k in (1, 3, 6, 12, 24)}
+    limit = min(exact.values()) + STEP_MARGIN
+    # the transfer's cost grows with k and falls with eps; a tenth of a step cannot be seen
+    k = min(k for k, e in exact.items() if e <= limit)
+    eps = 0.0
+    for candidate in (0.3, 0.6, 1.0, 2.0, 4.0):
+        if score(k, candidate) <= limit:
+            eps = candidate
+        else:
+            break
+    return k, eps, rows
 
 
 def main():
@@ -108,15 +123,17 @@ def main():
     ns = parser.parse_args()
     print(machine(), flush=True)
 
-    k, val_rows = choose_k(ns)
-    val_md = table(["validation shape", "method", "k", "colour error (linear)",
+    k, eps, val_rows = choose_transfer(ns)
+    val_md = table(["validation shape", "method", "k", "eps", "colour error (linear)",
                     "error (sRGB 8-bit steps)"], val_rows)
     print(val_md, flush=True)
-    print(f"chosen on {ns.val_shape}: k = {k}; the package's TRANSFER_K = {attrs.TRANSFER_K}"
-          f" ({'the same' if k == attrs.TRANSFER_K else 'DIFFERENT: change TRANSFER_K'})",
-          flush=True)
+    same = k == attrs.TRANSFER_K and eps == attrs.TRANSFER_EPS
+    print(f"chosen on {ns.val_shape}: k = {k}, eps = {eps:g}; the package's TRANSFER_K = "
+          f"{attrs.TRANSFER_K}, TRANSFER_EPS = {attrs.TRANSFER_EPS:g} "
+          f"({'the same' if same else 'DIFFERENT: change them'})", flush=True)
 
-    rows, data = [], {"k_chosen": k, "transfer_k": attrs.TRANSFER_K, "accuracy": []}
+    rows, data = [], {"k_chosen": k, "transfer_k": attrs.TRANSFER_K, "eps_chosen": eps,
+                      "transfer_eps": attrs.TRANSFER_EPS, "accuracy": []}
     for shape in TEST_SHAPES:
         pts, nrm, lo, hi = cloud_of(shape, ns.points, seed=0)
         colours = truth(pts, lo, hi)
@@ -156,9 +173,12 @@ def main():
                      "colour step s", "step / reconstruction"], cost_rows)
     print(cost_md, flush=True)
     md = (f"Weighting: each vertex gets the mean of its k nearest points' linear colours, "
-          f"weights 1/(d² + s²) (s: the cloud's typical spacing). k chosen on the "
-          f"validation shape ({ns.val_shape}): the fewest neighbours within {STEP_MARGIN} of "
-          f"an 8-bit step of the best: **{k}** (the package uses {attrs.TRANSFER_K}).\n\n"
+          f"weights 1/(d² + s²) (s: the cloud's typical spacing), the neighbours found by a "
+          f"search approximate within (1 + eps) of the true distances. Chosen on the "
+          f"validation shape ({ns.val_shape}): the fewest neighbours, then the loosest "
+          f"search, within {STEP_MARGIN} of an 8-bit step of the best exact search: "
+          f"**k = {k}, eps = {eps:g}** (the package uses {attrs.TRANSFER_K} and "
+          f"{attrs.TRANSFER_EPS:g}).\n\n"
           f"{val_md}\n\n{ns.points:,} points per shape, each method at its automatic "
           f"resolution (test shapes, never used for a choice):\n\n{acc_md}\n\nCost at "
           f"{ns.dense_points:,} points (bunny, one run each, same process):\n\n{cost_md}\n")

@@ -33,10 +33,10 @@ TRANSFER_BLOCK = 1 << 18
 #: the neighbour search of the transfer is approximate: each neighbour found is within
 #: (1 + TRANSFER_EPS) of the true k-th nearest distance, and points farther than
 #: TRANSFER_REACH typical spacings are not looked for (a vertex with none that near gets its
-#: k nearest wherever they are). A scratch run on 1 M points and 2.5 M vertices found the
-#: query quicker this way and the colours within one 8-bit step of the exact search; the
-#: whole step's cost and accuracy are what bench/colour_bench.py measures
-TRANSFER_EPS = 0.3
+#: k nearest wherever they are). bench/colour_bench.py chooses k and then this tolerance on
+#: its validation shape (the fewest neighbours, then the loosest search, whose error stays
+#: within a tenth of an 8-bit step of the best exact search) and measures the step's cost
+TRANSFER_EPS = 1.0
 TRANSFER_REACH = 4.0
 
 
@@ -166,10 +166,11 @@ def merge(attributes: dict, labels: np.ndarray, count: int) -> dict:
 
 
 def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing: float,
-             k: int = TRANSFER_K, tree=None, progress=None) -> dict:
+             k: int = TRANSFER_K, tree=None, progress=None, eps: float = TRANSFER_EPS) -> dict:
     """The attributes at ``vertices``: the ``1/(d**2 + spacing**2)``-weighted mean of the
-    ``k`` nearest of ``points`` (same frame; see the module docstring). ``tree``: a
-    ``scipy.spatial.cKDTree`` of ``points`` already built."""
+    ``k`` nearest of ``points`` (same frame; see the module docstring), found within
+    ``(1 + eps)`` of the true distances (0: exact). ``tree``: a ``scipy.spatial.cKDTree`` of
+    ``points`` already built."""
     from scipy.spatial import cKDTree
 
     if not attributes or len(vertices) == 0:
@@ -177,7 +178,7 @@ def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing
     k = int(min(k, len(points)))
     if tree is None:  # built once, for queries only: the quicker build
         tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-    s = max(float(spacing), 1e-12 * float(np.ptp(points, axis=0).max() or 1.0))
+    s = max(float(spacing), 1e-12 * float(np.max(tree.maxes - tree.mins) or 1.0))
     s2 = s * s
     out = {name: np.empty((len(vertices),) + v.shape[1:], dtype=np.float32)
            for name, v in attributes.items()}
@@ -185,7 +186,7 @@ def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing
         if progress is not None:
             progress.check()
         block = vertices[start:start + TRANSFER_BLOCK]
-        d, idx = tree.query(block, k=k, workers=-1, eps=TRANSFER_EPS,
+        d, idx = tree.query(block, k=k, workers=-1, eps=eps,
                             distance_upper_bound=TRANSFER_REACH * s)
         if k == 1:
             d, idx = d[:, None], idx[:, None]
@@ -201,11 +202,12 @@ def transfer(points: np.ndarray, attributes: dict, vertices: np.ndarray, spacing
         w = w.astype(np.float32)
         for name, value in attributes.items():
             target = out[name][start:start + len(block)]
-            target[...] = 0.0
             for j in range(k):  # slot by slot: no (block, k, 3) temporary
-                part = value[idx[:, j]]
+                # np.take gathers whole rows; value[idx[:, j]] took over twice as long
+                part = np.take(value, idx[:, j], axis=0, out=target if j == 0 else None)
                 part *= w[:, j, None] if part.ndim == 2 else w[:, j]
-                target += part
+                if j:
+                    target += part
     if "color" in out:
         np.clip(out["color"], 0.0, 1.0, out=out["color"])
     return out
