@@ -35,6 +35,7 @@ from .spec import (  # noqa: F401
     check_value,
     iter_fields,
     option,
+    seed_spec,
     spec,
 )
 
@@ -98,8 +99,7 @@ class _Common:
                         label="Carry Colours")
     normal_neighbors: int = spec(8, "Neighbours used to estimate or repair normals", min=3,
                                  max=200, label="Normal Neighbours", advanced=True)
-    seed: int = spec(0, "Random seed: the same input and seed give the same mesh on the CPU",
-                     min=0, max=2**31 - 1, label="Seed")
+    seed: int = seed_spec("Random seed: the same input and seed give the same mesh on the CPU")
     max_memory_gb: float = spec(8.0, "Refuse jobs whose estimated memory use exceeds this "
                                 "(jobs that need more than 90 % of the free memory are "
                                 "refused too)",

@@ -58,6 +58,37 @@ def spec(default, help: str, *, label: str | None = None, min=None, max=None, ch
     return field(default=default, metadata=meta)
 
 
+# --------------------------------------------------------------------------------------------
+# the machine settings: device, threads and seed mean the same in every learned model and
+# method, so each settings dataclass takes these three fields from here (one default, one
+# range, one thread rule: runtime.training_threads) and only says what the field is for
+
+
+#: what ``threads = 0`` means, everywhere
+THREADS_AUTOMATIC = ("0: automatic (one fewer than the machine's cores, at least one: training "
+                     "shares the machine with Blender, and a thread that waits for a busy core "
+                     "stalls every step; bench/threads_bench.py)")
+
+
+def device_spec(purpose: str = "Where to train and evaluate", *, choices=None,
+                cli: str | None = None):
+    """The ``device`` field: cpu by default, set on the command line (not in the panel's
+    settings: the panel has its own device choice)."""
+    return spec("cpu", purpose, choices=choices or DEVICES, ui=False, label="Device", cli=cli)
+
+
+def threads_spec(purpose: str = "CPU threads torch trains with", *, cli: str | None = None):
+    """The ``threads`` field: 0 (automatic) by default, an advanced setting."""
+    return spec(0, f"{purpose}; {THREADS_AUTOMATIC}", min=0, max=1024, advanced=True,
+                label="Threads", cli=cli)
+
+
+def seed_spec(purpose: str = "Random seed: the same input and seed give the same result on "
+                             "the CPU"):
+    """The ``seed`` field: 0 by default, any 31-bit value."""
+    return spec(0, purpose, min=0, max=2**31 - 1, label="Seed")
+
+
 def check_value(name: str, value, default, meta) -> None:
     """Raise :class:`SDFReconError` unless ``value`` fits a field whose default is
     ``default``: the same type (a whole number for an int field, true or false for a switch), a

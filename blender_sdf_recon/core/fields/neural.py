@@ -31,7 +31,8 @@ from ..runtime import (
     resolve_device,
     set_threads,
 )
-from ..spec import ACTIVATIONS, DEVICES, PRECISIONS, SCHEDULES, spec
+from ..runtime.training import Loop
+from ..spec import ACTIVATIONS, PRECISIONS, SCHEDULES, device_spec, spec, threads_spec
 
 if TYPE_CHECKING:
     from ..settings import ReconstructionSettings
@@ -126,13 +127,8 @@ class NeuralSettings:
                          label="Compile")
     precision: str = spec("fp32", "Arithmetic precision", choices=PRECISIONS, advanced=True,
                           label="Precision")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device")
-    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (one fewer than the "
-                        "machine's cores, at least one: training shares the machine with "
-                        "Blender, and a thread that has to wait for a busy core stalls every "
-                        "step; bench/threads_bench.py)", min=0, max=1024, advanced=True,
-                        label="Threads")
+    device: str = device_spec()
+    threads: int = threads_spec()
     save_model: str = spec("", "Save the trained decoder to this file (a torch .pt archive); "
                            "empty: next to the .blend in the UI, not saved in the CLI",
                            ui=False, subtype="FILE_PATH", label="Save Model")
@@ -661,7 +657,8 @@ def _train(points, normals, settings, progress):
         ema_params = [p for p in ema.parameters()]
         live_params = [p.detach() for p in model.parameters()]
     history = {"train": [], "val": []}
-    step = 0
+    # the bar every 16 steps: a cancel is still honoured within one step
+    loop = Loop(progress, total_steps, every=16)
     epochs_run = 0
     since_best = 0
     for epoch in range(ns.epochs):
@@ -675,9 +672,9 @@ def _train(points, normals, settings, progress):
         # long for tens of millions of samples, and it cannot check for a cancel by itself
         # (docs/benchmarks.md, *How soon a cancel is seen*)
         perm = cancellable(progress, torch.randperm, n, generator=gen).to(device)
-        running, count = 0.0, 0
+        loop.epoch_start()
         for b in range(steps_per_epoch):
-            if step >= total_steps:
+            if loop.done:
                 break
             idx = perm[b * batch:(b + 1) * batch]
             xb, yb = xt_t[idx], yt_t[idx]
@@ -692,20 +689,12 @@ def _train(points, normals, settings, progress):
             opt.step()
             sched.step()
             if ema is not None:
-                decay = min(ns.ema, (1.0 + step) / (10.0 + step))
+                decay = min(ns.ema, (1.0 + loop.step) / (10.0 + loop.step))
                 torch._foreach_mul_(ema_params, decay)
                 torch._foreach_add_(ema_params, live_params, alpha=1.0 - decay)
-            step += 1
-            running += float(loss.detach())
-            count += 1
-            if b % 16 == 0:
-                progress.update("training", step / total_steps,
-                                detail=f"epoch {epoch + 1} of {planned}",
-                                train_loss=running / count)
-            else:
-                progress.check()  # a cancel is honoured within one step, not sixteen
+            loop.stepped(float(loss.detach()), detail=f"epoch {epoch + 1} of {planned}")
         epochs_run = epoch + 1
-        train_loss = running / max(count, 1)
+        train_loss = loop.epoch_end()
         judged = ema if ema is not None else model
         val_loss = validate(judged, xv_t, yv_t, ns.clamp, dtype) if xv_t is not None \
             else train_loss
@@ -713,8 +702,7 @@ def _train(points, normals, settings, progress):
         history["val"].append(val_loss)
         # no held-out samples (fast preset): there is no validation loss to show
         shown = {"val_loss": val_loss} if xv_t is not None else {}
-        progress.update("training", step / total_steps, detail=f"epoch {epoch + 1} of {planned}",
-                        train_loss=train_loss, **shown)
+        loop.update(detail=f"epoch {epoch + 1} of {planned}", train_loss=train_loss, **shown)
         if val_loss < best_val:
             best_val, best_epoch, since_best = val_loss, epoch, 0
             best_state = copy.deepcopy(judged.state_dict())
@@ -722,14 +710,14 @@ def _train(points, normals, settings, progress):
             since_best += 1
         if ns.patience and since_best >= ns.patience:
             break
-        if step >= total_steps:
+        if loop.done:
             break
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()
     timings["training"] = time.perf_counter() - t0
     history.update({"best_epoch": best_epoch + 1, "best_val": best_val, "epochs": epochs_run,
-                    "steps": step, "timings": timings,
+                    "steps": loop.step, "timings": timings,
                     "precision": "bf16" if dtype is not None else "fp32",
                     "device": str(device)})
     return Trained(model, center, scale, ns, (points.min(axis=0), points.max(axis=0)), history,

@@ -49,7 +49,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from ..errors import ResourceError, SDFReconError
-from ..spec import DEVICES, spec
+from ..spec import device_spec, spec, threads_spec
 from . import Method, Prepared
 from .neural import TARGETS, NeuralSettings
 
@@ -105,16 +105,13 @@ class OccupancySettings:
                            label="Batch Size", advanced=True, cli="--occupancy-batch-size")
     steps: int = spec(6000, "Optimisation steps", min=1, max=10**8, label="Steps",
                       advanced=True, cli="--occupancy-steps")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device", cli="--occupancy-device")
+    device: str = device_spec(cli="--occupancy-device")
     drop_far: bool = spec(True, "Remove closed pieces of the mesh that come no nearer to any "
                           "input point than one sample noise (specks the decoder leaves in the "
                           "grid's corners, where few space samples land, and under open parts "
                           "of the cloud)",
                           label="Drop Far Pieces", advanced=True, cli="--occupancy-drop-far")
-    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (one fewer than the "
-                        "cores, at least one, as for Neural)", min=0, max=1024,
-                        label="Threads", advanced=True, cli="--occupancy-threads")
+    threads: int = threads_spec(cli="--occupancy-threads")
 
     def check(self) -> None:
         """Checks beyond each field's own (run by ``settings.validate``)."""
@@ -264,6 +261,7 @@ def _train(torch, points, normals, settings, progress, box) -> Occupancy:
     from ..fields.neural import MAX_SAMPLES, _lr_lambda, normalisation
     from ..progress import ensure
     from ..runtime import resolve_device
+    from ..runtime.training import Loop
     from ..spaces.imnet import model as imnet
 
     progress = ensure(progress)
@@ -299,12 +297,14 @@ def _train(torch, points, normals, settings, progress, box) -> Occupancy:
     xt, yt, wt = (torch.from_numpy(a).to(device) for a in (x, occ, weight))
     gen = torch.Generator(device="cpu").manual_seed(settings.seed)
     history = {"train": []}
-    step, running, count = 0, 0.0, 0
+    # the bar (and the loss history) every 16 steps, each the mean since the last; a cancel
+    # is honoured within one step
+    loop = Loop(progress, total_steps, every=16, first=False, window=True)
     epochs = -(-total_steps // steps_per_epoch)
-    while step < total_steps:
+    while not loop.done:
         perm = torch.randperm(n, generator=gen).to(device)
         for b in range(steps_per_epoch):
-            if step >= total_steps:
+            if loop.done:
                 break
             idx = perm[b * batch:(b + 1) * batch]
             opt.zero_grad(set_to_none=True)
@@ -312,17 +312,11 @@ def _train(torch, points, normals, settings, progress, box) -> Occupancy:
             loss.backward()
             opt.step()
             sched.step()
-            step += 1
-            running += float(loss.detach())
-            count += 1
-            if step % 16 == 0 or step == total_steps:
-                progress.update("training", step / total_steps,
-                                detail=f"step {step:,} of {total_steps:,}",
-                                train_loss=running / count)
-                history["train"].append(running / count)
-                running, count = 0.0, 0
-            else:
-                progress.check()  # a cancel is honoured within one step
+            shown = loop.stepped(float(loss.detach()),
+                                 detail=f"step {loop.step + 1:,} of {total_steps:,}")
+            if shown is not None:
+                history["train"].append(shown)
+    step = loop.step
     decoder.eval()
     gradient = _gradient_scale(torch, decoder, p_norm, device)
     timings["training"] = time.perf_counter() - t0

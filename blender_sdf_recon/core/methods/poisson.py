@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass
 
 from ..fields.poisson import DEFAULT_SIGMA
-from ..spec import DEVICES, spec
+from ..spec import device_spec, spec
 from . import Method, Prepared
 
 
@@ -44,9 +44,9 @@ class PoissonSettings:
                        "surface (bench/dense_bench.py: normal consistency at 1 M points)",
                        label="Mesh Smoothing", min=0, max=100, advanced=True,
                        cli="--poisson-smooth")
-    device: str = spec("cpu", "Where the spectral solve runs: numpy/scipy on the CPU, torch.fft "
-                       "on CUDA", choices=DEVICES, ui=False, cli="--poisson-device",
-                       label="Device")
+    device: str = device_spec("Where the spectral solve runs: numpy/scipy on the CPU, torch.fft "
+                              "on CUDA",
+                              cli="--poisson-device")
 
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SDFReconError
-from ..spec import spec
+from ..spec import device_spec, spec
 from . import Method, Prepared
 
 FRAMES = [
@@ -48,11 +48,11 @@ class PriorSettings:
                             "piece", min=0.0, max=0.5, label="Drop Specks", advanced=True)
     use_normals: bool = spec(True, "Fit the normals too where the cloud has them (off: "
                              "positions only)", label="Use Normals", advanced=True)
-    device: str = spec("cpu", "Where the code is fitted and the decoder evaluated",
-                       choices=[("cpu", "CPU", "The processor"),
-                                ("cuda", "CUDA", "An NVIDIA GPU (a CUDA build of torch)"),
-                                ("auto", "Automatic", "CUDA where there is one, else CPU")],
-                       ui=False, cli="--prior-device", label="Device")
+    device: str = device_spec("Where the code is fitted and the decoder evaluated",
+                              choices=[("cpu", "CPU", "The processor"),
+                                       ("cuda", "CUDA", "An NVIDIA GPU (a CUDA build of torch)"),
+                                       ("auto", "Automatic", "CUDA where there is one, else CPU")],
+                              cli="--prior-device")
 
 
 def fit_frame(points: np.ndarray) -> tuple[np.ndarray, float]:

@@ -47,7 +47,7 @@ import numpy as np
 
 from ..errors import NoSurfaceError
 from ..runtime import load_torch, resolve_device, set_threads
-from ..spec import DEVICES, spec
+from ..spec import device_spec, spec, threads_spec
 from . import Method, Prepared
 
 INITS = [
@@ -92,10 +92,8 @@ class SapSettings:
                           label="Resample", advanced=True, cli="--sap-resample")
     init: str = spec("pca", "Normals the source points start with when the cloud has none",
                      choices=INITS, label="Init Normals", advanced=True, cli="--sap-init")
-    device: str = spec("cpu", "Where the optimisation runs", choices=DEVICES, ui=False,
-                       cli="--sap-device", label="Device")
-    threads: int = spec(0, "CPU threads torch uses; 0: automatic (one fewer than the cores)",
-                        min=0, max=1024, label="Threads", advanced=True, cli="--sap-threads")
+    device: str = device_spec("Where the optimisation runs", cli="--sap-device")
+    threads: int = threads_spec("CPU threads torch uses", cli="--sap-threads")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -180,6 +178,7 @@ def optimise(points: np.ndarray, normals: np.ndarray | None, ss, resolution: int
     from ..fields.poisson import fft_shape, point_areas
     from ..meshing.grid import make_grid
     from ..progress import ensure
+    from ..runtime.training import Loop
 
     torch = load_torch()
     progress = ensure(progress)
@@ -216,7 +215,7 @@ def optimise(points: np.ndarray, normals: np.ndarray | None, ss, resolution: int
     # positions and normals); each stands for ``area`` of the surface in the solve
     nv = torch.as_tensor(start_n, dtype=dtype, device=device)
     losses, stages = [], []
-    done = 0
+    loop = Loop(progress, total, phase="optimising")
     sigma_world = 0.0
     start_sigma = None
     for stage, (res, steps) in enumerate(zip(resolutions, iterations, strict=True)):
@@ -238,18 +237,16 @@ def optimise(points: np.ndarray, normals: np.ndarray | None, ss, resolution: int
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda i, n=max(1, steps): 0.1 + 0.45 * (1 + np.cos(np.pi * min(i, n) / n)))
         for _ in range(steps):
-            progress.update("optimising", done / total,
-                            detail=f"grid {res}, step {done + 1} of {total}",
-                            train_loss=losses[-1] if losses else None)
             loss = _step(x, nv * area, grid, shape, solver, ss.samples, tree, target_t, rng,
                          dpsr, torch, progress)
             opt.zero_grad()
             loss.backward()
-            progress.check()
+            loop.check()
             opt.step()
             sched.step()
             losses.append(float(loss.detach()))
-            done += 1
+            loop.stepped(losses[-1], detail=f"grid {res}, step {loop.step + 1} of {total}",
+                         shown=losses[-1])
         sigma_world = ss.sigma * grid.spacing
         stages.append({"resolution": res, "iterations": steps,
                        "seconds": time.perf_counter() - t0})

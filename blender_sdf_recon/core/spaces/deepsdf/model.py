@@ -76,7 +76,8 @@ from ...io.spacefile import (
 )
 from ...progress import Progress, ensure
 from ...runtime import load_torch
-from ...spec import ACTIVATIONS, DEVICES, spec
+from ...runtime.training import Loop
+from ...spec import ACTIVATIONS, device_spec, seed_spec, spec, threads_spec
 
 KIND = "deepsdf"
 LABEL = "DeepSDF"
@@ -166,13 +167,11 @@ class DeepSDFSettings:
                               "waits, not the result); 0: automatic (about a third of a "
                               "second of work on a CPU core, 65536 on a GPU)", min=0,
                               max=1 << 24, label="Chunk Size", advanced=True)
-    seed: int = spec(0, "Random seed: the same collection and seed give the same space on the "
-                     "CPU, with any number of processes", min=0, max=2**31 - 1, label="Seed")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device")
-    threads: int = spec(0, "CPU threads torch trains with per process; 0: automatic (the "
-                        "Neural method's rule, divided among the processes)", min=0, max=1024,
-                        label="Threads", advanced=True)
+    seed: int = seed_spec("Random seed: the same collection and seed give the same space on the "
+                          "CPU, with any number of processes")
+    device: str = device_spec()
+    threads: int = threads_spec("CPU threads torch trains with per process (with several "
+                                "processes, the automatic count is divided among them)")
 
     def check(self) -> DeepSDFSettings:
         """Raise :class:`SDFReconError` naming the first value of the wrong type, not finite,
@@ -663,64 +662,66 @@ def _train(data, names, ds: DeepSDFSettings, progress, log, ctx: _Dist) -> Space
     chunk_size = chunk_rows(ds, device.type)
     block = min(k, chunk_size)
     dropout = ds.dropout > 0
-    history = {"loss": [], "data_loss": [], "epoch_loss": []}
+    # a rank never stops on its own: its cancel goes out with the step's all-reduce
+    loop = Loop(progress, total_steps,
+                report=lambda phase, fraction, **kw: _report(progress, ctx, fraction, **kw),
+                check=lambda: None if ctx.active else progress.check())
+    history = {"loss": [], "data_loss": [], "epoch_loss": loop.epoch_loss}
     t0 = time.perf_counter()
     log_every = max(1, ds.epochs // 50)
-    step = 0
     decoder.train()
     for epoch in range(ds.epochs):
-        order = epoch_order(ds.seed, epoch, n_shapes)
-        ramp = min(1.0, (epoch + 1) / ds.code_reg_ramp) if ds.code_reg_ramp else 1.0
-        epoch_sum = 0.0
-        for j in range(steps_per_epoch):
-            chosen = order[j * batch:(j + 1) * batch]
-            # units of work: (shape, block) with fixed blocks of a shape's k samples, so the
-            # dropout generators do not depend on how a rank groups them into chunks
-            units = []
-            for s in (int(s) for s in chosen if s % world == rank):
-                xyz_t, sdf_t, inside, outside = shape_data[s]
-                idx = draw_indices(ds.seed, step, s, k, inside, outside, len(sdf_t))
-                for b, start in enumerate(range(0, k, block)):
-                    units.append((s, b, idx[start:start + block]))
-            chunks, current, rows = [], [], 0
-            for u in units:
-                if current and rows + len(u[2]) > chunk_size:
-                    chunks.append(current)
-                    current, rows = [], 0
-                current.append(u)
-                rows += len(u[2])
-            chunks.append(current)  # may be empty: the rank still joins the all-reduce
-            opt.zero_grad(set_to_none=False)
-            data_sum = reg_sum = 0.0
-            scale = world / (batch * k)
-            for c, chunk in enumerate(chunks):
-                if not ctx.active:
-                    progress.check()
-                sync = contextlib.nullcontext() if world == 1 or c == len(chunks) - 1 \
-                    else model.no_sync()
-                with sync:
-                    d, r = _chunk_loss(torch, model, codes, chunk, shape_data, local, ds, step,
-                                       device, dropout, scale, world * ramp * ds.code_reg / batch)
-                data_sum += d
-                reg_sum += r
-            if world > 1 and codes.weight.grad is not None:
-                codes.weight.grad.div_(world)  # a code's gradient was made on one rank only
-            opt.step()
-            sched.step()
-            step += 1
-            cancel = float(getattr(progress, "cancelled", False))
-            stats = ctx.all_reduce(torch.tensor([data_sum, reg_sum, cancel], dtype=torch.float64,
-                                                device=device)).cpu().numpy()
-            if stats[2] > 0:
-                raise Cancelled()
-            data_loss = float(stats[0]) / (batch * k)
-            loss = data_loss + ramp * ds.code_reg * float(stats[1]) / batch
-            history["data_loss"].append(data_loss)
-            history["loss"].append(loss)
-            epoch_sum += data_loss
-            _report(progress, ctx, step / max(1, total_steps),
-                    detail=f"epoch {epoch + 1} of {ds.epochs}", train_loss=data_loss)
-        history["epoch_loss"].append(epoch_sum / max(1, steps_per_epoch))
+        with loop.epoch():
+            order = epoch_order(ds.seed, epoch, n_shapes)
+            ramp = min(1.0, (epoch + 1) / ds.code_reg_ramp) if ds.code_reg_ramp else 1.0
+            for j in range(steps_per_epoch):
+                step = loop.step
+                chosen = order[j * batch:(j + 1) * batch]
+                # units of work: (shape, block) with fixed blocks of a shape's k samples, so the
+                # dropout generators do not depend on how a rank groups them into chunks
+                units = []
+                for s in (int(s) for s in chosen if s % world == rank):
+                    xyz_t, sdf_t, inside, outside = shape_data[s]
+                    idx = draw_indices(ds.seed, step, s, k, inside, outside, len(sdf_t))
+                    for b, start in enumerate(range(0, k, block)):
+                        units.append((s, b, idx[start:start + block]))
+                chunks, current, rows = [], [], 0
+                for u in units:
+                    if current and rows + len(u[2]) > chunk_size:
+                        chunks.append(current)
+                        current, rows = [], 0
+                    current.append(u)
+                    rows += len(u[2])
+                chunks.append(current)  # may be empty: the rank still joins the all-reduce
+                opt.zero_grad(set_to_none=False)
+                data_sum = reg_sum = 0.0
+                scale = world / (batch * k)
+                for c, chunk in enumerate(chunks):
+                    loop.check()
+                    sync = contextlib.nullcontext() if world == 1 or c == len(chunks) - 1 \
+                        else model.no_sync()
+                    with sync:
+                        d, r = _chunk_loss(torch, model, codes, chunk, shape_data, local, ds,
+                                           step, device, dropout, scale,
+                                           world * ramp * ds.code_reg / batch)
+                    data_sum += d
+                    reg_sum += r
+                if world > 1 and codes.weight.grad is not None:
+                    codes.weight.grad.div_(world)  # a code's gradient was made on one rank only
+                opt.step()
+                sched.step()
+                cancel = float(getattr(progress, "cancelled", False))
+                stats = ctx.all_reduce(torch.tensor([data_sum, reg_sum, cancel],
+                                                    dtype=torch.float64,
+                                                    device=device)).cpu().numpy()
+                if stats[2] > 0:
+                    raise Cancelled()
+                data_loss = float(stats[0]) / (batch * k)
+                loss = data_loss + ramp * ds.code_reg * float(stats[1]) / batch
+                history["data_loss"].append(data_loss)
+                history["loss"].append(loss)
+                loop.stepped(data_loss, detail=f"epoch {epoch + 1} of {ds.epochs}",
+                             shown=data_loss)
         if log is not None and rank == 0 and (epoch % log_every == 0 or epoch == ds.epochs - 1):
             log(f"epoch {epoch + 1}/{ds.epochs}  loss {history['epoch_loss'][-1]:.5f}  "
                 f"{time.perf_counter() - t0:.1f}s")
@@ -730,7 +731,8 @@ def _train(data, names, ds: DeepSDFSettings, progress, log, ctx: _Dist) -> Space
     ctx.all_reduce(gathered)
     codes_np = gathered.cpu().numpy()
     history["code_norm"] = float(np.linalg.norm(codes_np, axis=1).mean())
-    history.update({"epochs": ds.epochs, "steps": step, "seconds": time.perf_counter() - t0,
+    history.update({"epochs": ds.epochs, "steps": loop.step,
+                    "seconds": time.perf_counter() - t0,
                     "memory_estimate": estimate_memory(ds, n_shapes, device.type),
                     "chunk_samples": chunk_size,
                     "world_size": world, "threads": threads, "device": str(device),
@@ -857,8 +859,9 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
         n_t = None if nrm is None else torch.from_numpy(nrm.astype(np.float32)).to(device)
         m = min(batch, len(pts))
         loss_value = math.nan
+        loop = Loop(progress, iterations, phase="fitting", every=10)
         for it in range(iterations):
-            progress.check()
+            loop.check()
             for group in opt.param_groups:
                 group["lr"] = lr * (0.1 if it >= iterations // 2 else 1.0)
             sel = torch.from_numpy(rng.integers(0, len(pts), m)).to(device)
@@ -875,10 +878,8 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
             loss.backward()
             opt.step()
             loss_value = float(loss.detach())
-            if it % 10 == 0 or it == iterations - 1:
-                progress.update("fitting", (it + 1) / iterations,
-                                detail=f"iteration {it + 1} of {iterations}",
-                                train_loss=loss_value)
+            loop.stepped(loss_value, detail=f"iteration {it + 1} of {iterations}",
+                         shown=loss_value)
     finally:
         for p, flag in zip(decoder.parameters(), flags, strict=True):
             p.requires_grad_(flag)

@@ -82,7 +82,8 @@ from ...io.spacefile import (
 )
 from ...progress import CheckOnly, Progress, ensure
 from ...runtime import load_torch, set_threads
-from ...spec import DEVICES, spec
+from ...runtime.training import Loop
+from ...spec import device_spec, seed_spec, spec, threads_spec
 
 KIND = "imnet"
 LABEL = "IM-NET"
@@ -178,12 +179,10 @@ class IMNetSettings:
                              max=1.0, label="Encoder Rate", advanced=True)
     beta1: float = spec(0.9, "Adam beta1 (IM-NET: 0.5)", min=0.0, max=0.9999, label="Beta1",
                         advanced=True)
-    seed: int = spec(0, "Random seed: the same collection and seed give the same space on the "
-                     "CPU", min=0, max=2**31 - 1, label="Seed")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device")
-    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (the Neural method's "
-                        "rule)", min=0, max=1024, label="Threads", advanced=True)
+    seed: int = seed_spec("Random seed: the same collection and seed give the same space on the "
+                          "CPU")
+    device: str = device_spec()
+    threads: int = threads_spec()
 
     def stage_list(self) -> list[int]:
         return _int_list("stages", self.stages, RESOLUTIONS)
@@ -278,10 +277,9 @@ class GANSettings:
     beta2: float = spec(0.999, "Adam beta2", min=0.0, max=0.99999, label="Beta2",
                         advanced=True)
     eps: float = spec(1e-8, "Adam epsilon", min=1e-12, max=1.0, label="Epsilon", advanced=True)
-    seed: int = spec(0, "Random seed", min=0, max=2**31 - 1, label="Seed")
-    device: str = spec("cpu", "Where to train", choices=DEVICES, ui=False, label="Device")
-    threads: int = spec(0, "CPU threads; 0: automatic", min=0, max=1024, label="Threads",
-                        advanced=True)
+    seed: int = seed_spec("Random seed")
+    device: str = device_spec("Where to train")
+    threads: int = threads_spec("CPU threads")
 
     def check(self) -> GANSettings:
         check_fields(self)
@@ -701,46 +699,40 @@ def train_space(data: list[ShapeVoxels], names: list[str], s: IMNetSettings, pro
     batch = min(s.shapes_per_batch, len(data))
     steps_per_epoch = len(data) // batch
     total_steps = steps_per_epoch * sum(epochs)
-    history = {"stages": stages, "stage_epochs": epochs, "epoch_loss": [],
-               "stage_start_loss": [], "epoch_seconds": [], "threads": threads}
-    step, train_seconds = 0, 0.0
+    loop = Loop(progress, total_steps)
+    history = {"stages": stages, "stage_epochs": epochs, "epoch_loss": loop.epoch_loss,
+               "stage_start_loss": [], "epoch_seconds": loop.epoch_seconds,
+               "threads": threads}
     limits = list(stage_seconds) if stage_seconds is not None else [math.inf] * len(stages)
     if len(limits) != len(stages):
         raise SDFReconError("stage_seconds needs one value per stage.")
     for r, n_epochs, limit in zip(stages, epochs, limits, strict=True):
         batcher = _Batcher(data, r, s, device)
-        stage_start = train_seconds
+        stage_start = loop.seconds
         for epoch in range(n_epochs):
-            if train_seconds - stage_start >= limit:
+            if loop.seconds - stage_start >= limit:
                 break
-            t0 = time.perf_counter()
-            encoder.train()
-            decoder.train()
-            order = rng.permutation(len(data))
-            total = 0.0
-            for b in range(steps_per_epoch):
-                progress.check()
-                idx = order[b * batch:(b + 1) * batch]
-                z = encoder(_volumes(torch, data, idx, device))
-                x, y, w, owner = batcher.rows(idx, rng)
-                pred = decoder(torch.cat([z[owner], x], dim=1)).squeeze(-1)
-                loss = weighted_mse(pred, y, w)
-                if epoch == 0 and b == 0:
-                    history["stage_start_loss"].append(float(loss.detach()))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += float(loss.detach())
-                step += 1
-                progress.update("training", step / max(1, total_steps),
-                                detail=f"{r}^3 stage, epoch {epoch + 1} of {n_epochs}",
-                                train_loss=total / (b + 1))
-            train_seconds += time.perf_counter() - t0
-            history["epoch_loss"].append(total / steps_per_epoch)
-            history["epoch_seconds"].append(train_seconds)
+            with loop.epoch():
+                encoder.train()
+                decoder.train()
+                order = rng.permutation(len(data))
+                for b in range(steps_per_epoch):
+                    loop.check()
+                    idx = order[b * batch:(b + 1) * batch]
+                    z = encoder(_volumes(torch, data, idx, device))
+                    x, y, w, owner = batcher.rows(idx, rng)
+                    pred = decoder(torch.cat([z[owner], x], dim=1)).squeeze(-1)
+                    loss = weighted_mse(pred, y, w)
+                    if epoch == 0 and b == 0:
+                        history["stage_start_loss"].append(float(loss.detach()))
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    loop.stepped(float(loss.detach()),
+                                 detail=f"{r}^3 stage, epoch {epoch + 1} of {n_epochs}")
             if on_epoch is not None:
-                on_epoch(r, epoch, train_seconds, encoder, decoder)
-    history["seconds"] = train_seconds
+                on_epoch(r, epoch, loop.seconds, encoder, decoder)
+    history["seconds"] = loop.seconds
     history["shapes"] = len(data)
     history["device"] = str(device)
     encoder.eval()
@@ -960,9 +952,11 @@ def train_gan(space: Space, gs: GANSettings, progress=None) -> Space:
     history = {"critic_loss": [], "generator_loss": [], "wasserstein": []}
     t0 = time.perf_counter()
     w_est = g_loss = math.nan
+    # the bar and the history every 50 generator updates (and at the last)
+    loop = Loop(progress, gs.iterations, every=50)
     for it in range(gs.iterations):
         for _ in range(gs.critic_steps):
-            progress.check()
+            loop.check()
             idx = torch.randint(0, n, (gs.batch,), generator=gen_cpu).to(device)
             real = real_all[idx]
             noise = torch.randn(gs.batch, gs.noise_dim, generator=gen_cpu).to(device)
@@ -986,13 +980,11 @@ def train_gan(space: Space, gs: GANSettings, progress=None) -> Space:
         for p_ in critic.parameters():
             p_.requires_grad_(True)
         g_loss = float(loss_g.detach())
-        if it % 50 == 0 or it == gs.iterations - 1:
+        if loop.stepped(g_loss, detail=f"iteration {it + 1} of {gs.iterations}",
+                        shown=w_est) is not None:
             history["critic_loss"].append(float(loss_d.detach()))
             history["generator_loss"].append(g_loss)
             history["wasserstein"].append(w_est)
-            progress.update("training", (it + 1) / gs.iterations,
-                            detail=f"iteration {it + 1} of {gs.iterations}",
-                            train_loss=w_est)
     history["seconds"] = time.perf_counter() - t0
     history["iterations"] = gs.iterations
     space.generator = gen.eval()
@@ -1093,8 +1085,9 @@ def fit(space: Space, points, normals=None, iterations: int = 200, progress=None
             p_t = torch.from_numpy(pts.astype(np.float32)).to(dev)
             n_t = None if nrm is None else torch.from_numpy(nrm.astype(np.float32)).to(dev)
             m = min(batch, len(pts))
+            loop = Loop(progress, iterations, phase="fitting", every=10)
             for it in range(iterations):
-                progress.check()
+                loop.check()
                 sel = torch.from_numpy(rng.integers(0, len(pts), m)).to(dev)
                 x = p_t[sel]
                 target = torch.full((m,), 0.5, device=dev)
@@ -1109,10 +1102,8 @@ def fit(space: Space, points, normals=None, iterations: int = 200, progress=None
                 loss.backward()
                 opt.step()
                 loss_value = float(loss.detach())
-                if it % 10 == 0 or it == iterations - 1:
-                    progress.update("fitting", (it + 1) / iterations,
-                                    detail=f"iteration {it + 1} of {iterations}",
-                                    train_loss=loss_value)
+                loop.stepped(loss_value, detail=f"iteration {it + 1} of {iterations}",
+                             shown=loss_value)
         finally:
             for p, flag in zip(decoder.parameters(), flags, strict=True):
                 p.requires_grad_(flag)

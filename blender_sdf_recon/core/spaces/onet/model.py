@@ -94,7 +94,8 @@ from ...io.spacefile import (
 )
 from ...progress import CheckOnly, Progress, ensure
 from ...runtime import load_torch, set_threads
-from ...spec import DEVICES, spec
+from ...runtime.training import Loop
+from ...spec import device_spec, seed_spec, spec, threads_spec
 from ..imnet.model import TRANSITION
 
 KIND = "onet"
@@ -155,12 +156,10 @@ class ONetSettings:
     threshold: float = spec(0.5, "Occupancy probability of the surface (ONet meshes its "
                             "point-cloud model at 0.2)", min=0.01, max=0.99,
                             label="Threshold", advanced=True)
-    seed: int = spec(0, "Random seed: the same collection and seed give the same space on the "
-                     "CPU", min=0, max=2**31 - 1, label="Seed")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device")
-    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (the Neural method's "
-                        "rule)", min=0, max=1024, label="Threads", advanced=True)
+    seed: int = seed_spec("Random seed: the same collection and seed give the same space on the "
+                          "CPU")
+    device: str = device_spec()
+    threads: int = threads_spec()
 
     def check(self) -> ONetSettings:
         check_fields(self)
@@ -525,39 +524,33 @@ def train_space(meshes, samples, names, s: ONetSettings, progress=None,
     batch = min(s.batch_shapes, len(names))
     steps_per_epoch = len(names) // batch
     total_steps = steps_per_epoch * s.epochs
-    history = {"epoch_loss": [], "epoch_seconds": [], "threads": threads}
-    step, train_seconds = 0, 0.0
+    loop = Loop(progress, total_steps)
+    history = {"epoch_loss": loop.epoch_loss, "epoch_seconds": loop.epoch_seconds,
+               "threads": threads}
     bce = torch.nn.functional.binary_cross_entropy_with_logits
     for epoch in range(s.epochs):
-        t0 = time.perf_counter()
-        encoder.train()
-        decoder.train()
-        order = rng.permutation(len(names))
-        total = 0.0
-        for b in range(steps_per_epoch):
-            progress.check()
-            idx = order[b * batch:(b + 1) * batch]
-            clouds = torch.from_numpy(training_clouds(samplers, s, epoch, idx)).to(device)
-            q, occ = (torch.from_numpy(a).to(device) for a in
-                      _queries(samples, idx, s.points_per_shape, rng))
-            loss = bce(decoder(q, encoder(clouds)), occ)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach())
-            step += 1
-            progress.update("training", step / max(1, total_steps),
-                            detail=f"epoch {epoch + 1} of {s.epochs}",
-                            train_loss=total / (b + 1))
-        train_seconds += time.perf_counter() - t0
-        history["epoch_loss"].append(total / steps_per_epoch)
-        history["epoch_seconds"].append(train_seconds)
+        with loop.epoch():
+            encoder.train()
+            decoder.train()
+            order = rng.permutation(len(names))
+            for b in range(steps_per_epoch):
+                loop.check()
+                idx = order[b * batch:(b + 1) * batch]
+                clouds = torch.from_numpy(training_clouds(samplers, s, epoch, idx)).to(device)
+                q, occ = (torch.from_numpy(a).to(device) for a in
+                          _queries(samples, idx, s.points_per_shape, rng))
+                loss = bce(decoder(q, encoder(clouds)), occ)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                loop.stepped(float(loss.detach()), detail=f"epoch {epoch + 1} of {s.epochs}")
         if on_epoch is not None:
             encoder.eval()
             decoder.eval()
-            on_epoch(epoch, train_seconds,
+            on_epoch(epoch, loop.seconds,
                      Space(encoder, decoder, np.zeros((len(names), s.latent_dim), np.float32),
                            names, s, history, device))
+    step, train_seconds = loop.step, loop.seconds
     t0 = time.perf_counter()
     recalibrate(encoder, decoder, samplers, samples, s, device, rng, progress)
     history["recalibrate_seconds"] = time.perf_counter() - t0

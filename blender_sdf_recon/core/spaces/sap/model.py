@@ -74,7 +74,7 @@ from ...io import modelfile, npzcache
 from ...io.spacefile import check_fields, check_size, defaults, header, make_preset, read_header
 from ...progress import CheckOnly, ensure
 from ...runtime import load_torch
-from ...spec import DEVICES, spec
+from ...spec import device_spec, seed_spec, spec, threads_spec
 
 KIND = "sap"
 LABEL = "SAP"
@@ -151,12 +151,10 @@ class SapNetSettings:
                              label="Shapes per Step", advanced=True)
     lr: float = spec(1e-3, "Adam learning rate (SAP: 5e-4)", min=1e-7, max=1.0,
                      label="Learning Rate", advanced=True)
-    seed: int = spec(0, "Random seed: the same collection and seed give the same space on the "
-                     "CPU", min=0, max=2**31 - 1, label="Seed")
-    device: str = spec("cpu", "Where to train and evaluate", choices=DEVICES, ui=False,
-                       label="Device")
-    threads: int = spec(0, "CPU threads torch trains with; 0: automatic (the Neural method's "
-                        "rule)", min=0, max=1024, label="Threads", advanced=True)
+    seed: int = seed_spec("Random seed: the same collection and seed give the same space on the "
+                          "CPU")
+    device: str = device_spec()
+    threads: int = threads_spec()
 
     def check(self) -> SapNetSettings:
         check_fields(self)
@@ -553,6 +551,7 @@ def train_space(collection, names, s: SapNetSettings, progress=None, targets=Non
     any update (``start_loss``) and the training time."""
     from ...data.collection import input_cloud
     from ...runtime import resolve_device, set_threads
+    from ...runtime.training import Loop
 
     torch = load_torch()
     s.check()
@@ -574,40 +573,32 @@ def train_space(collection, names, s: SapNetSettings, progress=None, targets=Non
     batch = min(s.batch_shapes, len(names))
     steps_per_epoch = max(1, len(names) // batch)
     total_steps = steps_per_epoch * s.epochs
-    history = {"epoch_loss": [], "epoch_seconds": [], "start_loss": None, "threads": threads}
-    train_seconds, step = 0.0, 0
+    loop = Loop(progress, total_steps)
+    history = {"epoch_loss": loop.epoch_loss, "epoch_seconds": loop.epoch_seconds,
+               "start_loss": None, "threads": threads}
     for epoch in range(s.epochs):
-        t0 = time.perf_counter()
-        net.train()
-        order = rng.permutation(len(names))
-        total = 0.0
-        for b in range(steps_per_epoch):
-            progress.check()
-            idx = order[b * batch:(b + 1) * batch]
-            clouds = np.stack([input_cloud(meshes[i], s.input_points, s.noise,
-                                           cloud_seed(s.seed, epoch, int(i)))[0] for i in idx])
-            chis, _, _ = predict(torch.from_numpy(clouds.astype(np.float32)).to(device),
-                                 progress)
-            loss = sum(grid_loss(chi, target_t[i], s.tanh) for chi, i in
-                       zip(chis, idx, strict=True)) / len(idx)
-            progress.check()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            step_loss = float(loss.detach())
-            if history["start_loss"] is None:
-                history["start_loss"] = step_loss
-            opt.step()
-            total += step_loss
-            step += 1
-            progress.update("training", step / total_steps,
-                            detail=f"epoch {epoch + 1} of {s.epochs}",
-                            train_loss=total / (b + 1))
-        train_seconds += time.perf_counter() - t0
-        history["epoch_loss"].append(total / steps_per_epoch)
-        history["epoch_seconds"].append(train_seconds)
+        with loop.epoch():
+            net.train()
+            order = rng.permutation(len(names))
+            for b in range(steps_per_epoch):
+                loop.check()
+                idx = order[b * batch:(b + 1) * batch]
+                clouds = np.stack([input_cloud(meshes[i], s.input_points, s.noise,
+                                               cloud_seed(s.seed, epoch, int(i)))[0]
+                                   for i in idx])
+                chis, _, _ = predict(torch.from_numpy(clouds.astype(np.float32)).to(device),
+                                     progress)
+                loss = sum(grid_loss(chi, target_t[i], s.tanh) for chi, i in
+                           zip(chis, idx, strict=True)) / len(idx)
+                loop.check()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                loop.stepped(float(loss.detach()), detail=f"epoch {epoch + 1} of {s.epochs}")
         if on_epoch is not None:
-            on_epoch(epoch, train_seconds, net)
-    history.update(seconds=train_seconds, shapes=len(names), device=str(device))
+            on_epoch(epoch, loop.seconds, net)
+    history.update(start_loss=loop.first_loss, seconds=loop.seconds, shapes=len(names),
+                   device=str(device))
     return Space(net.eval(), names, s, history, device)
 
 
