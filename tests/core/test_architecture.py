@@ -4,7 +4,8 @@ each say what lives there.
 
 The layers, lowest first (a module may import its own layer and the ones below):
 
-0. errors, spec, progress; meshing.mesh (the Mesh type every layer passes around)
+0. errors, spec, progress; meshing.mesh (the Mesh type every layer passes around) and
+   meshing.frame (the unit-sphere frame)
 1. io (files), runtime (torch)
 2. cloud.neighbors, meshing.grid, meshing.extract
 3. cloud.clean
@@ -29,7 +30,8 @@ from conftest import ROOT
 
 PKG = "blender_sdf_recon"
 LAYERS = [
-    (0, ["core.errors", "core.spec", "core.progress", "core.meshing.mesh"]),
+    (0, ["core.errors", "core.spec", "core.progress", "core.meshing.mesh",
+         "core.meshing.frame"]),
     (1, ["core.io", "core.runtime", "core.cloud.attributes"]),
     (2, ["core.cloud.neighbors", "core.meshing.grid", "core.meshing.extract",
          "core.meshing"]),

@@ -38,6 +38,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..errors import SDFReconError
+from ..meshing.frame import unit_sphere
 from ..meshing.mesh import Mesh
 
 FAMILIES = ("sofa", "chair", "table", "airplane")
@@ -752,9 +753,7 @@ def normalise(mesh: Mesh) -> tuple[Mesh, np.ndarray, float]:
     """The mesh moved and scaled into the unit sphere: (mesh, centre, scale) with
     ``x_n = (x - centre) * scale``, ``centre`` the centre of the vertices' bounding box and the
     farthest vertex at radius :data:`UNIT_RADIUS`."""
-    lo, hi = mesh.bounds()
-    centre = (lo + hi) / 2.0
-    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+    centre, radius = unit_sphere(mesh.vertices, "box")
     if not radius > 0:
         raise SDFReconError("the mesh has no extent (all its vertices are at one point).")
     scale = UNIT_RADIUS / radius

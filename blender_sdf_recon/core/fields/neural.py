@@ -24,6 +24,7 @@ import numpy as np
 from ..cloud.neighbors import touched
 from ..errors import ModelFileError, ResourceError, SDFReconError
 from ..io import modelfile
+from ..meshing.frame import unit_sphere
 from ..progress import CheckOnly, Progress, cancellable, ensure
 from ..runtime import (
     autocast_dtype,
@@ -323,8 +324,7 @@ def clamped_l1(pred, target, clamp: float):
 def normalisation(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre (the mean) and scale (largest distance to it) that map the cloud into the unit
     sphere."""
-    center = points.mean(axis=0)
-    scale = float(np.linalg.norm(points - center, axis=1).max())
+    center, scale = unit_sphere(points, "mean")
     if not scale > 0:
         raise SDFReconError("all points are at the same position; nothing to learn.")
     return center, scale

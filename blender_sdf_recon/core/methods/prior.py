@@ -60,10 +60,9 @@ def fit_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
     bounding box's centre at the origin, the farthest point at the collection's radius
     (``families.UNIT_RADIUS``, 0.97)."""
     from ..data.families import UNIT_RADIUS
+    from ..meshing.frame import unit_sphere
 
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    radius = float(np.linalg.norm(points - centre, axis=1).max())
+    centre, radius = unit_sphere(points, "box")
     return centre, (radius / UNIT_RADIUS) if radius > 0 else 1.0
 
 
