@@ -147,7 +147,7 @@ def cmd_space_train(ns) -> int:
     return 0
 
 
-def _code_for(model, space, what: str, ns, progress):
+def _code_for(model, space, what: str, st, progress):
     """A latent code: a training shape's by name, or one fitted to a point-cloud file."""
     if what in getattr(space, "names", []):
         return space.code(what), {"source": "training shape", "name": what}
@@ -163,40 +163,36 @@ def _code_for(model, space, what: str, ns, progress):
     for line in cloud.warnings:
         print(f"warning: {line}", file=sys.stderr)
     points = cloud.points
-    centre, scale = (np.zeros(3), 1.0) if ns.frame == "space" else prior.fit_frame(points)
+    centre, scale = (np.zeros(3), 1.0) if st.frame == "space" else prior.fit_frame(points)
     code, info = model.fit(space, (points - centre) / scale, cloud.normals,
-                           iterations=ns.iterations, progress=progress)
+                           iterations=st.iterations, progress=progress)
     return code, {"source": str(path), "residual": info.get("residual")}
 
 
 def cmd_space_interpolate(ns) -> int:
     from .core import spaces
-    from .core.spaces.deepsdf import model as autodecoder
-    if not 8 <= ns.resolution <= 2048:
-        raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
     from .core.meshing import budget
-    budget.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
-    if ns.steps < 2 or ns.steps > 1000:
-        raise core.SDFReconError(f"--steps is {ns.steps}; give 2 to 1000 (the endpoints "
-                                 "included).")
-    names = [f"step_{i:03d}.ply" for i in range(ns.steps)] + ["interpolation.json"]
+    from .core.spaces.deepsdf import model as autodecoder
+    st = spec.from_arguments(spaces.InterpolationSettings, ns, "interp.")
+    budget.check_memory(spaces.unit_grid(st.resolution), True, 4.0)
+    names = [f"step_{i:03d}.ply" for i in range(st.steps)] + ["interpolation.json"]
     folder = _results_folder(ns, "space interpolate", r"^step_\d{3,}\.ply$",
                              "interpolation.json", names,
                              [("the space file", ns.space), ("--from", ns.source),
                               ("--to", ns.target)])
     out = folder.root
     progress = _progress(ns)
-    model, space = spaces.load(ns.space, ns.device)
+    model, space = spaces.load(ns.space, st.device)
     model.check_latent("interpolation")
-    code_a, info_a = _code_for(model, space, ns.source, ns, progress)
-    code_b, info_b = _code_for(model, space, ns.target, ns, progress)
-    codes = autodecoder.interpolate(code_a, code_b, ns.steps)
+    code_a, info_a = _code_for(model, space, ns.source, st, progress)
+    code_b, info_b = _code_for(model, space, ns.target, st, progress)
+    codes = autodecoder.interpolate(code_a, code_b, st.steps)
     rows = []
     for i, code in enumerate(codes):
         progress.update("meshing", i / len(codes), detail=f"step {i + 1}/{len(codes)}")
-        mesh = spaces.mesh_of(model, space, code, ns.resolution,
+        mesh = spaces.mesh_of(model, space, code, st.resolution,
                               progress=CheckOnly(progress),
-                              min_piece=ns.min_piece)
+                              min_piece=st.min_piece)
         path = folder.path(f"step_{i:03d}.ply")
         core.write_mesh(path, mesh)
         rows.append({"step": i, "t": i / (len(codes) - 1), "file": str(path),
@@ -261,34 +257,28 @@ def cmd_space_train_gan(ns) -> int:
 def cmd_space_generate(ns) -> int:
     from .core import spaces
     from .core.meshing import budget
-    if not 8 <= ns.resolution <= 2048:
-        raise core.SDFReconError(f"--resolution is {ns.resolution}; give 8 to 2048.")
-    if not 1 <= ns.count <= 10000:
-        raise core.SDFReconError(f"--count is {ns.count}; give 1 to 10000 shapes.")
-    if not 0 <= ns.seed < 2**32:
-        raise core.SDFReconError(f"--seed is {ns.seed}; give a whole number from 0 to "
-                                 f"{2**32 - 1:,}.")
-    budget.check_memory(spaces.unit_grid(ns.resolution), True, 4.0)
-    names = [f"shape_{i:03d}.ply" for i in range(ns.count)] + ["generation.json"]
+    st = spec.from_arguments(spaces.GenerationSettings, ns, "gen.")
+    budget.check_memory(spaces.unit_grid(st.resolution), True, 4.0)
+    names = [f"shape_{i:03d}.ply" for i in range(st.count)] + ["generation.json"]
     folder = _results_folder(ns, "space generate", r"^shape_\d{3,}\.ply$", "generation.json",
                              names, [("the space file", ns.space)])
     progress = _progress(ns)
-    model, space = spaces.load(ns.space, ns.device)
+    model, space = spaces.load(ns.space, st.device)
     if not getattr(space, "can_generate", False):
         how = ("train one with 'python -m blender_sdf_recon space train-gan SPACE --out GAN'"
                if model.id == "imnet" else
                f"only IM-NET spaces get one (IM-GAN), not {model.label} spaces")
         raise core.SDFReconError(f"{ns.space} has no generator; {how}.")
     out = folder.root
-    codes = space.generate(ns.count, ns.seed)
+    codes = space.generate(st.count, st.seed)
     check = CheckOnly(progress)
     rows = []
     for i, code in enumerate(codes):
         progress.update("meshing", i / len(codes), detail=f"shape {i + 1}/{len(codes)}")
         name, distance = space.nearest(code)
         try:
-            mesh = spaces.mesh_of(model, space, code, ns.resolution, progress=check,
-                                  min_piece=ns.min_piece)
+            mesh = spaces.mesh_of(model, space, code, st.resolution, progress=check,
+                                  min_piece=st.min_piece)
         except core.NoSurfaceError:
             rows.append({"index": i, "file": None, "faces": 0, "components": 0,
                          "closed": False, "empty": True, "nearest_training_shape": name,
@@ -300,8 +290,8 @@ def cmd_space_generate(ns) -> int:
                      "components": mesh.component_count(), "closed": mesh.is_closed(),
                      "nearest_training_shape": name, "nearest_distance": distance})
     single = sum(r["components"] == 1 and r["closed"] for r in rows)
-    summary = {"out": str(out), "space": str(ns.space), "count": len(rows), "seed": ns.seed,
-               "resolution": ns.resolution, "shapes": rows,
+    summary = {"out": str(out), "space": str(ns.space), "count": len(rows), "seed": st.seed,
+               "resolution": st.resolution, "shapes": rows,
                "single_closed_component": single,
                "empty": sum(bool(r.get("empty")) for r in rows)}
     safeio.write_json(folder.path("generation.json"), summary, default=float)
@@ -434,6 +424,12 @@ def cmd_compare_spaces(ns) -> int:
     return 0
 
 
+def _output_flags(parser, what: str = "a JSON summary") -> None:
+    """--json and --quiet, as every subcommand has them."""
+    parser.add_argument("--json", action="store_true", help=f"print {what}")
+    parser.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+
+
 def add_parsers(sub) -> None:
     from .core import spaces
     from .core.data import families
@@ -460,8 +456,7 @@ def add_parsers(sub) -> None:
                        help="share of shapes held out for validation: for choosing settings, "
                             "neither trained on nor tested (default: 0)")
         p.add_argument("--overwrite", action="store_true", help="replace a collection there")
-        p.add_argument("--json", action="store_true", help="print a JSON summary")
-        p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+        _output_flags(p)
         p.set_defaults(func=func)
 
     sp = sub.add_parser("space", help="train and use learned shape spaces",
@@ -481,8 +476,7 @@ def add_parsers(sub) -> None:
     tr.add_argument("--device", default=None, choices=["cpu", "cuda", "mps", "auto"],
                     help="where to train (default: cpu)")
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
-    tr.add_argument("--json", action="store_true", help="print a JSON summary")
-    tr.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    _output_flags(tr)
     _model_options(tr)
     tr.set_defaults(func=cmd_space_train)
 
@@ -491,21 +485,9 @@ def add_parsers(sub) -> None:
     it.add_argument("--from", dest="source", required=True, help="a training shape's name, or "
                     "a point cloud (fitted first)")
     it.add_argument("--to", dest="target", required=True, help="likewise")
-    it.add_argument("--steps", type=int, default=8, help="meshes, the endpoints included "
-                    "(default: 8)")
     it.add_argument("--out", "-o", required=True, help="folder for step_000.ply ...")
-    it.add_argument("--resolution", type=int, default=128, help="extraction grid (default: "
-                    "128)")
-    it.add_argument("--min-piece", type=float, default=0.005, help="drop closed pieces smaller "
-                    "than this fraction of the surface area, specks where the field grazes zero "
-                    "(default: 0.005; 0 keeps every piece)")
-    it.add_argument("--iterations", type=int, default=400, help="code fitting steps for a "
-                    "cloud (default: 400)")
-    it.add_argument("--frame", default="fit", choices=["fit", "space"], help="how a cloud is "
-                    "placed in the space (default: fit its box to the unit sphere)")
-    it.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
-    it.add_argument("--json", action="store_true", help="print a JSON summary")
-    it.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    spec.add_arguments(it, spaces.InterpolationSettings, "interp.")
+    _output_flags(it)
     it.set_defaults(func=cmd_space_interpolate)
 
     from .core import settings as S
@@ -520,24 +502,15 @@ def add_parsers(sub) -> None:
     for f, _meta in S.iter_fields(imnet.GANSettings):
         if f.name != "preset":
             spec.add_argument(tg, f, f"gan.{f.name}")
-    tg.add_argument("--json", action="store_true", help="print a JSON summary")
-    tg.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    _output_flags(tg)
     tg.set_defaults(func=cmd_space_train_gan)
 
     ge = ssub.add_parser("generate", help="new shapes from a space's IM-GAN generator")
     ge.add_argument("space", help="a space file with a generator ('space train-gan')")
-    ge.add_argument("--count", type=int, default=16, help="shapes to make (default: 16)")
-    ge.add_argument("--seed", type=int, default=0, help="the same seed gives the same shapes "
-                    "(default: 0)")
     ge.add_argument("--out", "-o", required=True, help="folder for shape_000.ply ... and "
                     "generation.json")
-    ge.add_argument("--resolution", type=int, default=128, help="extraction grid (default: "
-                    "128; 256 and 512 work through the adaptive extraction)")
-    ge.add_argument("--min-piece", type=float, default=0.005, help="drop closed pieces smaller "
-                    "than this fraction of the surface area (default: 0.005; 0 keeps all)")
-    ge.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
-    ge.add_argument("--json", action="store_true", help="print a JSON summary")
-    ge.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    spec.add_arguments(ge, spaces.GenerationSettings, "gen.")
+    _output_flags(ge)
     ge.set_defaults(func=cmd_space_generate)
 
     info = ssub.add_parser("info", help="what a space file holds")
@@ -557,8 +530,7 @@ def add_parsers(sub) -> None:
     es.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
     es.add_argument("--max-memory-gb", type=float, default=8.0, help="refuse --samples whose "
                     "estimated memory exceeds this (default: 8)")
-    es.add_argument("--json", action="store_true", help="print one JSON object")
-    es.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    _output_flags(es, "one JSON object")
     es.set_defaults(func=cmd_evaluate_set)
 
     cs = sub.add_parser("compare-spaces", help="the Shape As Points document's Table 1: "
@@ -602,6 +574,5 @@ def add_parsers(sub) -> None:
                     "models are still reused)")
     cs.add_argument("--figure", action=argparse.BooleanOptionalAction, default=True,
                     help="render the comparison figures (needs bpy; default: on)")
-    cs.add_argument("--json", action="store_true", help="print one JSON summary")
-    cs.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    _output_flags(cs, "one JSON summary")
     cs.set_defaults(func=cmd_compare_spaces)

@@ -17,8 +17,12 @@ import numpy as np
 
 from ..core.errors import NoSurfaceError, SDFReconError
 from ..core.progress import CheckOnly
+from ..core.spaces import GenerationSettings, InterpolationSettings
 from . import objects
 from .background import BackgroundTask
+
+#: the defaults, as on the command line
+_INTERPOLATION, _GENERATION = InterpolationSettings(), GenerationSettings()
 
 #: the job key of shape-space work (one at a time; the panel shows its progress)
 JOB_KEY = "Shape Space"
@@ -136,8 +140,9 @@ def training(collection_dir: str, out: str, model_id: str = "deepsdf", preset: s
     return BackgroundTask(JOB_KEY, "training", work, finish)
 
 
-def interpolation(space_file: str, source: str, target: str, steps: int = 8,
-                  resolution: int = 96, frame_start: int | None = None) -> BackgroundTask:
+def interpolation(space_file: str, source: str, target: str,
+                  steps: int = _INTERPOLATION.steps, resolution: int = _INTERPOLATION.resolution,
+                  frame_start: int | None = None) -> BackgroundTask:
     """Meshes along the line between two training shapes' codes, made at finish as one object
     per step in a new collection, each visible (viewport and render) on its own frame only, so
     the animation plays back step by step."""
@@ -231,8 +236,8 @@ def grid_cells(count: int) -> tuple[int, int]:
     return math.ceil(count / cols), cols
 
 
-def generation(space_file: str, count: int = 16, seed: int = 0, resolution: int = 64,
-               centre=None) -> BackgroundTask:
+def generation(space_file: str, count: int = _GENERATION.count, seed: int = _GENERATION.seed,
+               resolution: int = _GENERATION.resolution, centre=None) -> BackgroundTask:
     """``count`` new shapes drawn (seeded) from the space's generator, meshed in the background
     and made at finish as one object each, laid out in a grid in a new collection centred at
     ``centre`` (default: the 3D cursor). A drawn feature with no surface is left out (and

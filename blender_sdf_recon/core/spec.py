@@ -89,40 +89,42 @@ def seed_spec(purpose: str = "Random seed: the same input and seed give the same
     return spec(0, purpose, min=0, max=2**31 - 1, label="Seed")
 
 
-def check_value(name: str, value, default, meta) -> None:
+def check_value(name: str, value, default, meta, called: str | None = None) -> None:
     """Raise :class:`SDFReconError` unless ``value`` fits a field whose default is
     ``default``: the same type (a whole number for an int field, true or false for a switch), a
     finite number (NaN and infinity compare False with every bound, so they are refused by
-    name), within ``min``/``max``, one of the ``choices``."""
+    name), within ``min``/``max``, one of the ``choices``. The message names the setting as
+    ``called`` (a command line's ``--option``), else ``setting 'name'``."""
+    who = called or f"setting '{name}'"
     if meta.get("choices"):
         ids = [c[0] for c in meta["choices"]]
         if value not in ids:
-            raise SDFReconError(f"setting '{name}' is {value!r}; choose one of "
+            raise SDFReconError(f"{who} is {value!r}; choose one of "
                                 f"{', '.join(ids)}.")
         return
     if isinstance(default, bool):
         if not isinstance(value, (bool, np.bool_)):
-            raise SDFReconError(f"setting '{name}' is {value!r}; it must be true or false.")
+            raise SDFReconError(f"{who} is {value!r}; it must be true or false.")
         return
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise SDFReconError(f"setting '{name}' is {value!r}; it must be text.")
+            raise SDFReconError(f"{who} is {value!r}; it must be text.")
         return
     if isinstance(default, int):
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a whole number.")
+            raise SDFReconError(f"{who} is {value!r}; it must be a whole number.")
     elif isinstance(default, float):
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
                                                                           np.floating)):
-            raise SDFReconError(f"setting '{name}' is {value!r}; it must be a number.")
+            raise SDFReconError(f"{who} is {value!r}; it must be a number.")
         if not math.isfinite(value):
-            raise SDFReconError(f"setting '{name}' is {value}; it must be a finite number.")
+            raise SDFReconError(f"{who} is {value}; it must be a finite number.")
     else:
         return
     if meta.get("min") is not None and value < meta["min"]:
-        raise SDFReconError(f"setting '{name}' is {value}; it must be at least {meta['min']}.")
+        raise SDFReconError(f"{who} is {value}; it must be at least {meta['min']}.")
     if meta.get("max") is not None and value > meta["max"]:
-        raise SDFReconError(f"setting '{name}' is {value}; it must be at most {meta['max']}.")
+        raise SDFReconError(f"{who} is {value}; it must be at most {meta['max']}.")
 
 
 def option(name: str, meta) -> str:
@@ -150,6 +152,28 @@ def add_argument(group, f, dest: str) -> None:
         kwargs["type"] = type(f.default)
         kwargs["metavar"] = f.name.upper()
     group.add_argument(option(f.name, meta), **kwargs)
+
+
+def add_arguments(parser, cls, prefix: str, skip=()) -> None:
+    """One option per field of settings dataclass ``cls`` (see :func:`add_argument`), stored
+    as ``prefix + name``."""
+    for f, _meta in iter_fields(cls):
+        if f.name not in skip:
+            add_argument(parser, f, prefix + f.name)
+
+
+def from_arguments(cls, ns, prefix: str, **given):
+    """A ``cls`` from the options :func:`add_arguments` added: its defaults, then ``given``,
+    then every option given, each checked (a refusal names the option)."""
+    values = dict(given)
+    for f, _meta in iter_fields(cls):
+        value = getattr(ns, prefix + f.name, None)
+        if value is not None:
+            values[f.name] = value
+    for f, meta in iter_fields(cls):
+        if f.name in values:
+            check_value(f.name, values[f.name], f.default, meta, called=option(f.name, meta))
+    return cls(**values)
 
 
 def _resolution(text: str) -> int:

@@ -24,6 +24,7 @@ from ..core.eval.metrics import (
     EvaluationSettings,
     error_legend,
 )
+from ..core.spaces import GenerationSettings, InterpolationSettings
 
 _INT32 = 2**31 - 1
 _applying_preset = False
@@ -150,6 +151,12 @@ def _is_mesh(self, obj):
     return obj.type == "MESH"
 
 
+def _field_property(cls, name: str):
+    """The bpy property of one field of a settings dataclass."""
+    f = cls.__dataclass_fields__[name]
+    return make_property(f, f.metadata)
+
+
 def _eval_property(name: str):
     """An IntProperty for one field of the evaluation settings (its default, range, text)."""
     f = EvaluationSettings.__dataclass_fields__[name]
@@ -225,16 +232,12 @@ _top.update({
                                   description="A training shape of the space, by name"),
     "interp_to": StringProperty(name="To", default="",
                                 description="Another training shape of the space"),
-    "interp_steps": IntProperty(name="Steps", default=8, min=2, max=1000,
-                                description="Meshes, the endpoints included (one per frame)"),
-    "interp_resolution": IntProperty(name="Resolution", default=96, min=16, max=512,
-                                     description="Extraction grid of each step"),
-    "gen_count": IntProperty(name="Shapes", default=16, min=1, max=256,
-                             description="New shapes to draw from the space's generator"),
-    "gen_seed": IntProperty(name="Seed", default=0, min=0, max=2**31 - 1,
-                            description="The same space and seed draw the same shapes"),
-    "gen_resolution": IntProperty(name="Resolution", default=64, min=16, max=512,
-                                  description="Extraction grid of each generated shape"),
+    # the command line's defaults and ranges (space interpolate / generate)
+    "interp_steps": _field_property(InterpolationSettings, "steps"),
+    "interp_resolution": _field_property(InterpolationSettings, "resolution"),
+    "gen_count": _field_property(GenerationSettings, "count"),
+    "gen_seed": _field_property(GenerationSettings, "seed"),
+    "gen_resolution": _field_property(GenerationSettings, "resolution"),
     "remesh_resolution": IntProperty(
         name="Re-mesh Resolution", default=256, min=8, max=2048,
         description="Resolution for re-extracting a Neural result from its saved decoder"),

@@ -190,3 +190,18 @@ def test_every_text_fits_the_default_sidebar(bpy_clean, shared_data, method):
         job.join(5)
         jobs.forget(job)
     assert texts and not too_long(texts), too_long(texts)
+
+
+def test_the_shape_space_panel_s_defaults_are_the_command_line_s(bpy_clean):
+    import bpy
+
+    from blender_sdf_recon.core.spaces import GenerationSettings, InterpolationSettings
+
+    st = bpy.context.scene.sdf_recon
+    interp, gen = InterpolationSettings(), GenerationSettings()
+    assert (st.interp_steps, st.interp_resolution) == (interp.steps, interp.resolution)
+    assert (st.gen_count, st.gen_seed, st.gen_resolution) == (gen.count, gen.seed,
+                                                                gen.resolution)
+    prop = st.bl_rna.properties["interp_resolution"]
+    meta = InterpolationSettings.__dataclass_fields__["resolution"].metadata
+    assert (prop.hard_min, prop.hard_max) == (meta["min"], meta["max"])

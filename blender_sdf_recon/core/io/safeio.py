@@ -373,10 +373,17 @@ class FolderLock:
             except OSError as exc:
                 raise write_error(self.path, exc) from None
             if not _lock_nb(fd):
-                try:
-                    holder = os.pread(fd, 64, 0).decode("ascii", "replace").split()
-                except (OSError, AttributeError):
-                    holder = []
+                # the holder writes its process id just after it takes the lock: a second
+                # writer that comes in between waits a moment for it, to name the process
+                holder = []
+                for _wait in range(20):
+                    try:
+                        holder = os.pread(fd, 64, 0).decode("ascii", "replace").split()
+                    except (OSError, AttributeError):
+                        break
+                    if holder:
+                        break
+                    time.sleep(0.025)
                 os.close(fd)
                 who = f"process {holder[0]}" if holder else "another process"
                 raise SDFReconError(f"the {self.what} {self.folder} is being written by {who} "

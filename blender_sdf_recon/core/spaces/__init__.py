@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import ModelFileError, SDFReconError
+from ..spec import device_spec, seed_spec, spec
 
 BUILTIN = (
     "deepsdf",
@@ -141,6 +142,44 @@ def unit_grid(resolution: int, padding: float = 0.05):
 #: the share of the surface area below which a closed piece is a speck (see the Prior
 #: method's ``min_piece``)
 MIN_PIECE = 0.005
+
+
+@dataclass
+class InterpolationSettings:
+    """What ``space interpolate`` and the panel's Interpolate take (one home for the defaults
+    of both; the command line's options are generated from these fields)."""
+
+    steps: int = spec(8, "Meshes, the endpoints included (in Blender, one per frame)", min=2,
+                      max=1000, label="Steps")
+    resolution: int = spec(128, "Extraction grid of each step", min=8, max=2048,
+                           label="Resolution")
+    min_piece: float = spec(MIN_PIECE, "Drop closed pieces smaller than this fraction of the "
+                            "surface area, specks where the field grazes zero; 0 keeps every "
+                            "piece", min=0.0, max=1.0, label="Smallest Piece", advanced=True)
+    iterations: int = spec(400, "Code fitting steps for a cloud given as an endpoint", min=1,
+                           max=1_000_000, label="Iterations", advanced=True)
+    frame: str = spec("fit", "How a cloud given as an endpoint is placed in the space",
+                      choices=[("fit", "Fit", "Its bounding box's centre at the origin, its "
+                                "farthest point at the collection's radius"),
+                               ("space", "Space", "As given: already in the space's frame")],
+                      label="Frame", advanced=True)
+    device: str = device_spec("Where the codes are fitted and the steps decoded")
+
+
+@dataclass
+class GenerationSettings:
+    """What ``space generate`` and the panel's Generate take (as
+    :class:`InterpolationSettings`)."""
+
+    count: int = spec(16, "Shapes to draw from the space's generator", min=1, max=10_000,
+                      label="Shapes")
+    seed: int = seed_spec("The same space and seed draw the same shapes")
+    resolution: int = spec(128, "Extraction grid of each shape (256 and 512 work through the "
+                           "adaptive extraction)", min=8, max=2048, label="Resolution")
+    min_piece: float = spec(MIN_PIECE, "Drop closed pieces smaller than this fraction of the "
+                            "surface area; 0 keeps every piece", min=0.0, max=1.0,
+                            label="Smallest Piece", advanced=True)
+    device: str = device_spec("Where the shapes are decoded")
 
 
 def mesh_of(model: SpaceModel, space, code, resolution: int = 128, progress=None,
