@@ -128,10 +128,48 @@ def job_inputs(obj, settings: ReconstructionSettings) -> JobInputs:
 
 def run_job(inputs: JobInputs, progress: core.Progress | None = None) -> core.ReconstructionResult:
     """The heavy part: no bpy, safe in a worker thread."""
+    linear = world_linear(inputs)
+    if linear is None:
+        return _reconstruct(inputs.points, inputs.normals, inputs, progress)
+    # the Prior's pose is found in the scene's frame (its up axis is the scene's +Z, and the
+    # object's own turn and scale are part of what is fitted): the points go in turned and
+    # scaled as the scene shows them (no translation, so no digits are lost) and the mesh
+    # comes back into the object's frame, where the result object shares its transform
+    inverse = np.linalg.inv(linear)
+    normals = None
+    if inputs.normals is not None:
+        normals = inputs.normals @ inverse  # directions: the inverse transpose
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    result = _reconstruct(inputs.points @ linear.T, normals, inputs, progress)
+    result.mesh.vertices = result.mesh.vertices @ inverse.T
+    result.points = result.points @ inverse.T
+    result.origin = np.asarray(result.origin) @ inverse.T
+    if result.normals is not None:
+        n = result.normals @ linear
+        result.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    result.stats.setdefault("prior", {})["object_transform"] = [[float(v) for v in row]
+                                                                for row in linear]
+    return result
+
+
+def world_linear(inputs: JobInputs) -> np.ndarray | None:
+    """The object's turn and scale (3, 3) when the job fits a pose in the scene's frame and
+    the object has one; None otherwise."""
+    st = inputs.settings
+    if st.method != "prior" or st.group("prior").frame != "pose":
+        return None
+    linear = np.asarray(inputs.matrix_world, dtype=np.float64)[:3, :3]
+    if np.allclose(linear, np.eye(3), rtol=0.0, atol=1e-12) or \
+            not abs(np.linalg.det(linear)) > 1e-12:
+        return None
+    return linear
+
+
+def _reconstruct(points, normals, inputs: JobInputs, progress):
     if inputs.attributes:
-        return core.reconstruct(inputs.points, inputs.normals, inputs.settings, progress,
+        return core.reconstruct(points, normals, inputs.settings, progress,
                                 attributes=inputs.attributes)
-    return core.reconstruct(inputs.points, inputs.normals, inputs.settings, progress)
+    return core.reconstruct(points, normals, inputs.settings, progress)
 
 
 def results_collection(points_name: str, parent_name: str | None = None):

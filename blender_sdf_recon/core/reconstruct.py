@@ -229,6 +229,11 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None,
                                           settings=settings, progress=progress, origin=origin,
                                           mean_neighbour_distance=cleaned.mean_neighbour_distance))
     field_fn, post = prepared.field, prepared.post
+    if prepared.grid is not None:
+        grid = prepared.grid
+        stats["grid_shape"] = list(grid.shape)
+        stats["voxel_size"] = grid.spacing
+        budget.check_job(len(points), grid, settings, points)
     stats.update(prepared.stats)
     timings.update(prepared.timings)
 

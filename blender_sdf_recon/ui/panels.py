@@ -219,6 +219,8 @@ class SDF_RECON_PT_result(_SubPanel, bpy.types.Panel):
             col.label(text=f"Ran on {ran_on}")
         for line in cleaning_lines(rec.get("stats", {}).get("cleaning", {})):
             col.label(text=line)
+        for line in prior_lines(rec.get("stats", {}).get("prior", {})):
+            col.label(text=line)
         carried = pipeline.carried_attributes(rec)
         if carried:
             names = " and ".join({"color": "colour"}.get(n, n) for n in carried)
@@ -301,6 +303,20 @@ def draw_legend(layout, context, record: dict) -> None:
         row = box.row(align=True)
         row.prop(swatches, f"c{i}", text="")
         row.label(text=text)
+
+
+def prior_lines(report: dict) -> list[str]:
+    """The Prior's fit for the Result panel: its residual and, with the pose frame, the pose
+    it found ('Turned 131.0°, scale 0.59, 24 starts')."""
+    lines = []
+    if report.get("residual") is not None:
+        lines.append(f"Fit residual {report['residual']:.4f} (space units)")
+    pose = report.get("pose")
+    if pose:
+        starts = len(pose.get("starts") or [])
+        lines.append(f"Pose: turned {pose['yaw_degrees']:.1f}° about {pose.get('up', '+Z')}")
+        lines.append(f"  scale {pose['scale']:.3g}, best of {starts} starts")
+    return lines
 
 
 def cleaning_lines(report: dict) -> list[str]:

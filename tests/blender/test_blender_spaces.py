@@ -307,3 +307,54 @@ def test_feed_forward_spaces_train_and_reconstruct_from_positions_in_blender(bpy
         with pytest.raises(RuntimeError, match="no latent code per shape"):
             bpy.ops.sdf_recon.space_interpolate()
         assert set(bpy.data.objects) == before
+
+
+def test_prior_completes_a_turned_scaled_moved_points_object_on_its_points(bpy_clean, tmp_path):
+    """Reconstruct with Prior (pose frame) on a points object at a location, turn and scale:
+    the completed shape sits on the points in the scene, and the Result panel shows the
+    pose."""
+    import math
+
+    import bpy
+    from mathutils import Euler, Vector
+    from test_pose import moved, normalised, shape, tiny_space
+
+    from blender_sdf_recon.blender import objects, pipeline
+    from blender_sdf_recon.core.data import shapes
+    from blender_sdf_recon.core.meshing.mesh import Mesh, MeshDistance
+    from blender_sdf_recon.ui import panels
+
+    torch.set_num_threads(1)
+    path = tiny_space().save(tmp_path / "space.safetensors")
+    u, n = shapes.sample(normalised(shape(2))[0], 1500, seed=3, bound=1.0)
+    keep = u @ np.array([0.6, 0.0, 0.8]) < 0.1  # a part cut away
+    # the object's data lie at another yaw and scale; the object adds its own turn and scale
+    local, local_n = moved(u[keep], n[keep], math.radians(40.0), 2.0, np.array([1.0, 2.0, 0.5]))
+    obj = objects.create_points_object("scan", local, local_n)
+    obj.location = Vector((5.0, -3.0, 2.0))
+    obj.rotation_euler = Euler((0.0, 0.0, math.radians(75.0)))
+    obj.scale = (0.5, 0.5, 0.5)
+    bpy.context.view_layer.objects.active = obj
+    bpy.context.view_layer.update()
+    st = bpy.context.scene.sdf_recon
+    st.points_object = obj
+    st.method, st.resolution = "prior", 64
+    st.prior.space, st.prior.iterations = str(path), 300
+    assert st.prior.frame == "pose"
+    assert bpy.ops.sdf_recon.reconstruct() == {"FINISHED"}
+    result = bpy.context.active_object
+    assert result is not obj and len(result.data.polygons) > 0
+    world = np.array(obj.matrix_world)
+    assert np.allclose(np.array(result.matrix_world), world)  # shares the points' transform
+
+    def in_scene(v):
+        return v @ world[:3, :3].T + world[:3, 3]
+
+    verts = in_scene(np.array([v.co[:] for v in result.data.vertices]))
+    surface = Mesh(verts, np.array([p.vertices[:] for p in result.data.polygons]))
+    points = in_scene(local)
+    d, _, _ = MeshDistance(surface).query(points)
+    size = float(np.ptp(points, axis=0).max())
+    assert float(np.mean(d)) < 0.02 * size, (float(np.mean(d)), size)
+    lines = panels.prior_lines(pipeline.result_record(result)["stats"]["prior"])
+    assert lines[0].startswith("Fit residual") and lines[1].startswith("Pose: turned")

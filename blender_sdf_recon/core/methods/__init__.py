@@ -61,6 +61,9 @@ class Prepared:
     post: Callable | None = None  #: mesh -> (mesh, faces removed), run after extraction
     model_path: str | None = None  #: a file the method saved (a trained decoder)
     model: Any = None  #: the trained model, for re-meshing without a file
+    #: the grid to extract on instead of the one made before ``prepare`` (a fit that finds
+    #: where the surface is: the Prior's pose); the same resolution, so the same memory
+    grid: Any = None
 
 
 @dataclass(frozen=True)

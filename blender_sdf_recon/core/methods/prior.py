@@ -16,6 +16,10 @@ from ..spec import device_spec, spec
 from . import Method, Prepared
 
 FRAMES = [
+    ("pose", "Fit the pose", "Find the turn about the up axis, the shift and the scale that "
+                             "put the cloud into the space's frame, together with the code "
+                             "(several starting turns and scales, the best kept): for scans "
+                             "in any pose, partial ones included"),
     ("fit", "Fit to sphere", "Centre the cloud's bounding box and scale its farthest point to "
                              "the radius the collection's shapes have (for complete clouds in "
                              "any coordinates)"),
@@ -40,8 +44,15 @@ class PriorSettings:
                            "keeps that feature; a DeepSDF space needs at least 1; ONet and "
                            "SAP spaces encode the cloud in one pass and ignore it)", min=0,
                            max=100000, label="Iterations")
-    frame: str = spec("fit", "How the cloud is placed in the space's frame", choices=FRAMES,
+    frame: str = spec("pose", "How the cloud is placed in the space's frame", choices=FRAMES,
                       label="Frame")
+    up: str = spec("+Z", "The cloud's up axis, turned onto the space's (+Z, as the built-in "
+                   "families and Blender's scenes have it) before the pose is fitted",
+                   choices=[(k, k, f"{k} is up") for k in ("+Z", "+Y", "+X", "-Z", "-Y", "-X")],
+                   label="Up Axis", cli="--prior-up")
+    starts: int = spec(8, "Starting turns about the up axis of the pose fit (each at three "
+                       "scales); the fit with the lowest residual is refined", min=1, max=64,
+                       label="Starting Turns", advanced=True, cli="--pose-starts")
     min_piece: float = spec(0.005, "Drop closed pieces of the mesh smaller than this fraction "
                             "of its surface area: specks (a few voxels) where the learned field "
                             "grazes zero, which no shape of a collection has; 0 keeps every "
@@ -67,7 +78,8 @@ def fit_frame(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def frame(points: np.ndarray, settings, origin=None) -> tuple[np.ndarray, float]:
-    """(centre, scale) with unit-sphere coordinates u = (local - centre) / scale."""
+    """(centre, scale) with unit-sphere coordinates u = (local - centre) / scale (for
+    ``pose``: the fit frame the pose search starts from)."""
     if settings.prior.frame == "space":
         origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
         return -origin, 1.0
@@ -103,19 +115,29 @@ def prepare(job) -> Prepared:
     job.progress.update("loading", 0.0)
     model, space = spaces.load(ps.space, ps.device)
     t_load = time.perf_counter() - t0
+    from ..spaces import pose as P
+
     centre, scale = frame(job.points, job.settings, job.origin)
-    unit = (job.points - centre) / scale
     normals = job.normals if ps.use_normals else None
     t0 = time.perf_counter()
     job.progress.update("fitting", 0.0)
-    code, info = model.fit(space, unit, normals, iterations=ps.iterations,
-                           progress=job.progress, seed=job.settings.seed)
+    if ps.frame == "pose":
+        base = P.Pose(centre, scale, up=P.up_rotation(ps.up))
+        code, fitted, info = P.search(model, space, job.points, normals, base,
+                                      iterations=ps.iterations, yaws=ps.starts,
+                                      progress=job.progress, seed=job.settings.seed)
+    else:
+        fitted = P.Pose(centre, scale)
+        code, info = model.fit(space, fitted.to_space(job.points), normals,
+                               iterations=ps.iterations, progress=job.progress,
+                               seed=job.settings.seed)
     t_fit = time.perf_counter() - t0
     inner = model.field(space, code, progress=job.progress)
+    units = fitted.units
 
     def field(q):
-        values, ok = inner((np.asarray(q, dtype=np.float64) - centre) / scale)
-        return (values * scale).astype(np.float32), ok
+        values, ok = inner(fitted.to_space(q))
+        return (values * units).astype(np.float32), ok
 
     residual = float(info.get("residual", float("nan")))
     stats = {"prior": {"space": str(ps.space), "kind": model.id, "residual": residual,
@@ -124,6 +146,16 @@ def prepare(job) -> Prepared:
                        "nearest_distance": info.get("nearest_distance"),
                        "iterations": info.get("iterations"), "frame": ps.frame,
                        "centre": [float(v) for v in centre], "scale": scale}}
+    grid = None
+    if ps.frame == "pose":
+        stats["prior"]["pose"] = fitted.report(job.origin) | {
+            "residual": residual, "starts": info.get("starts"), "up": ps.up}
+        # the space's unit sphere, where the completed shape can be, seen from the input
+        r = (1.0 + job.settings.padding) * units
+        middle = fitted.to_local(np.zeros((1, 3)))[0]
+        from ..meshing.grid import make_grid as make
+
+        grid = make(np.stack([middle - r, middle + r]), job.settings.resolution, 0.0)
     flat = np.asarray(code, dtype=np.float64).ravel()
     if flat.size <= MAX_REPORTED_CODE:  # a latent code; not a feed-forward model's point set
         stats["prior"]["code"] = [float(v) for v in flat]
@@ -141,7 +173,7 @@ def prepare(job) -> Prepared:
         return mesh, 0
 
     return Prepared(field=field, stats=stats, timings={"load_space": t_load, "fit": t_fit},
-                    post=post)
+                    post=post, grid=grid)
 
 
 def memory(n_points: int, grid_bytes: int, settings) -> dict:

@@ -62,6 +62,12 @@ class SpaceModel:
     #: the nearest training shape); False for a feed-forward model whose "code" is what it
     #: predicts for one cloud (SAP's oriented points)
     latent: bool = True
+    #: (space, local points, normals, base Pose, iterations=, yaws=, progress=, seed=) ->
+    #: (code, Pose, info): the code and the pose fitted jointly (core/spaces/pose.py); None:
+    #: the pose is searched by fitting the code at each start's pose with ``fit``
+    fit_pose: Callable | None = None
+    #: the fit iterations at each start of that search (the rest follow at the best start)
+    search_iterations: int = 0
 
     def check_latent(self, what: str) -> None:
         """Refuse ``what`` (e.g. "interpolation") for a space without latent codes."""

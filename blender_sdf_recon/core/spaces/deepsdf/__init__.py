@@ -39,6 +39,13 @@ def fit(space, points, normals=None, iterations=400, progress=None, seed=0):
                     progress=progress)
 
 
+def fit_pose(space, points, normals, base, iterations=400, yaws=8, progress=None, seed=0):
+    from .model import fit_pose as fit
+
+    return fit(space, points, normals, base, iterations=iterations, yaws=yaws,
+               progress=progress, seed=seed)
+
+
 def field(space, code, progress=None):
     return space.field(code, progress=progress)
 
@@ -48,5 +55,5 @@ MODEL = SpaceModel(
     description="Auto-decoder: one decoder and one latent code per shape (Park et al. 2019)",
     settings=DeepSDFSettings, presets=DEEPSDF_PRESETS, make_settings=deepsdf_preset,
     train=train, load=load, fit=fit,
-    field=field,
+    field=field, fit_pose=fit_pose,
 )

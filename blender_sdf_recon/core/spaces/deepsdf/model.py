@@ -894,6 +894,155 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
     return code, info
 
 
+#: iterations every start of the pose search runs before the best is kept
+POSE_SEARCH_ITERATIONS = 60
+#: Adam step sizes of the pose: yaw (radians), shift (space units), log scale
+POSE_LR = (0.02, 5e-3, 5e-3)
+
+
+def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 400, *,
+             yaws: int = 8, scales=None, search_iterations: int = POSE_SEARCH_ITERATIONS,
+             batch: int = 1024, lr: float = 5e-3, offset: float = 0.025, seed: int = 0,
+             progress: Progress | None = None):
+    """:func:`fit_code` with the pose (core/spaces/pose.py): the code, yaw, shift and log
+    scale of ``u = scale * R_yaw @ A @ (x - centre) / radius + shift`` optimised together, so
+    ``f(z, u(p)) = 0`` at the local ``points`` (and ``f(z, u(p) + e R n) = e`` with normals).
+
+    Every start (``yaws`` turns times ``scales``, default pose.START_SCALES) runs
+    ``search_iterations`` in one batch (each start its own code and pose; Adam keeps them
+    independent); the start with the lowest mean |f| at up to 2,048 of the points goes on
+    alone for ``iterations`` more (the rate x0.1 at half, as :func:`fit_code`). The scale stays
+    within pose.SCALE_RANGE of the fit frame's.
+
+    Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
+    start's yaw, scale and residual at the end of the search) and ``chosen``."""
+    from .. import pose as P
+
+    torch = load_torch()
+    progress = ensure(progress)
+    base = base if base is not None else P.Pose(np.zeros(3), 1.0)
+    scales = P.START_SCALES if scales is None else tuple(scales)
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not len(pts) or not np.isfinite(pts).all():
+        raise SDFReconError(f"fit_pose needs finite points (n, 3) with n > 0; got shape "
+                            f"{pts.shape}.")
+    if int(iterations) < 1:
+        raise SDFReconError("fitting a pose needs at least one iteration.")
+    ds = space.settings
+    device, decoder = space.device, space.decoder
+    rng = np.random.default_rng(seed)
+    # the fixed part of the map: the fit frame and the up rotation, in float64 here
+    u0 = (pts - base.centre) / base.radius @ base.up.T
+    n0 = None
+    if normals is not None:
+        n0 = np.asarray(normals, dtype=np.float64)
+        length = np.linalg.norm(n0, axis=1, keepdims=True)
+        if n0.shape != pts.shape or not np.isfinite(n0).all() or not (length > 0).all():
+            raise SDFReconError("the normals must be finite, non-zero and match the points.")
+        n0 = (n0 / length) @ base.up.T
+    grid = P.starts(int(yaws), scales)
+    lo, hi = (math.log(v) for v in P.SCALE_RANGE)
+    p_t = torch.from_numpy(u0.astype(np.float32)).to(device)
+    n_t = None if n0 is None else torch.from_numpy(n0.astype(np.float32)).to(device)
+    m = min(batch, len(pts))
+    t0 = time.perf_counter()
+
+    def transform(yaw, log_s, shift, x):
+        """x (m, 3) -> (S, m, 3) for every start's pose."""
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        zero, one = torch.zeros_like(c), torch.ones_like(c)
+        rot = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1),
+                           torch.stack([zero, zero, one], -1)], -2)  # (S, 3, 3)
+        return torch.exp(log_s)[:, None, None] * torch.einsum("sij,mj->smi", rot, x), rot
+
+    def losses(z, yaw, log_s, shift, sel, e):
+        u, rot = transform(yaw, log_s, shift, p_t[sel])
+        u = u + shift[:, None, :]
+        x, target = u, torch.zeros(u.shape[:2], device=device)
+        if n_t is not None:
+            nu = torch.einsum("sij,mj->smi", rot, n_t[sel])
+            x = torch.cat([u, u + e[None, :, None] * nu], dim=1)
+            target = torch.cat([target, e[None, :].expand(len(u), -1)], dim=1)
+        rows = torch.cat([z[:, None, :].expand(-1, x.shape[1], -1), x], dim=-1)
+        pred = decoder(rows.reshape(-1, rows.shape[-1])).reshape(x.shape[:2])
+        return torch.abs(pred - target).mean(dim=1) + ds.code_reg * (z * z).sum(dim=1)
+
+    def run(z, yaw, log_s, shift, steps, phase_lr, loop, label) -> float:
+        opt = torch.optim.Adam([{"params": [z], "lr": phase_lr},
+                                {"params": [yaw], "lr": POSE_LR[0]},
+                                {"params": [shift], "lr": POSE_LR[1]},
+                                {"params": [log_s], "lr": POSE_LR[2]}])
+        base_lrs = [g["lr"] for g in opt.param_groups]
+        value = math.nan
+        for it in range(steps):
+            loop.check()
+            if label == "refining":
+                for g, b in zip(opt.param_groups, base_lrs, strict=True):
+                    g["lr"] = b * (0.1 if it >= steps // 2 else 1.0)
+            sel = torch.from_numpy(rng.integers(0, len(pts), m)).to(device)
+            e = torch.from_numpy(rng.uniform(-offset, offset, m).astype(np.float32)).to(device)
+            opt.zero_grad()
+            per_start = losses(z, yaw, log_s, shift, sel, e)
+            per_start.sum().backward()
+            opt.step()
+            with torch.no_grad():
+                log_s.clamp_(lo, hi)
+            value = float(per_start.detach().min())
+            loop.stepped(value, detail=f"{label}, step {it + 1} of {steps}", shown=value)
+        return value
+
+    flags = [p.requires_grad for p in decoder.parameters()]
+    for p in decoder.parameters():
+        p.requires_grad_(False)
+    decoder.eval()
+    try:
+        from ...runtime.training import Loop
+
+        loop = Loop(progress, search_iterations + int(iterations), phase="fitting", every=10)
+        n_starts = len(grid)
+        z0 = rng.normal(0.0, ds.code_std, ds.latent_dim).astype(np.float32)
+        z = torch.tensor(np.tile(z0, (n_starts, 1)), device=device, requires_grad=True)
+        yaw = torch.tensor([g[0] for g in grid], dtype=torch.float32, device=device,
+                           requires_grad=True)
+        log_s = torch.tensor([math.log(g[1]) for g in grid], dtype=torch.float32,
+                             device=device, requires_grad=True)
+        shift = torch.zeros(n_starts, 3, device=device, requires_grad=True)
+        run(z, yaw, log_s, shift, search_iterations, lr, loop,
+            f"{n_starts} starting poses")
+        # each start judged on the same points, without offsets or the code prior
+        judge = torch.from_numpy(rng.choice(len(pts), min(len(pts), 2048), replace=False)
+                                 ).to(device)
+        with torch.no_grad():
+            u, _ = transform(yaw, log_s, shift, p_t[judge])
+            u = u + shift[:, None, :]
+            rows = torch.cat([z[:, None, :].expand(-1, u.shape[1], -1), u], dim=-1)
+            res = decoder(rows.reshape(-1, rows.shape[-1])).reshape(u.shape[:2]).abs().mean(1)
+        res = res.cpu().numpy()
+        chosen = int(np.argmin(res))
+        tried = [{"yaw_degrees": math.degrees(g[0]), "scale": g[1], "residual": float(r)}
+                 for g, r in zip(grid, res, strict=True)]
+        keep = slice(chosen, chosen + 1)
+        z, yaw, log_s, shift = (t.detach()[keep].clone().requires_grad_(True)
+                                for t in (z, yaw, log_s, shift))
+        loss_value = run(z, yaw, log_s, shift, int(iterations), lr, loop, "refining")
+    finally:
+        for p, flag in zip(decoder.parameters(), flags, strict=True):
+            p.requires_grad_(flag)
+    code = z.detach()[0].cpu().numpy().astype(np.float32)
+    pose = P.Pose(base.centre, base.radius, float(yaw.detach()[0]) % (2 * math.pi),
+                  float(torch.exp(log_s.detach()[0])),
+                  shift.detach()[0].cpu().numpy().astype(np.float64), base.up)
+    residual = np.abs(space.field(code, progress=progress)(pose.to_space(pts))[0])
+    nearest, distance = space.nearest(code)
+    info = {"residual": float(residual.mean()), "residual_median": float(np.median(residual)),
+            "loss": loss_value, "iterations": int(iterations),
+            "search_iterations": search_iterations, "seconds": time.perf_counter() - t0,
+            "code_norm": float(np.linalg.norm(code)), "nearest": nearest,
+            "nearest_distance": distance, "normals": normals is not None, "points": len(pts),
+            "starts": tried, "chosen": chosen}
+    return code, pose, info
+
+
 def interpolate(code_a, code_b, steps: int) -> np.ndarray:
     """``steps`` codes (steps, latent_dim) on the straight line from ``code_a`` to ``code_b``;
     the first and last rows are exactly the inputs."""

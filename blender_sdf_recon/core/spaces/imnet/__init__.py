@@ -52,4 +52,6 @@ MODEL = SpaceModel(
     # *Measurements quoted in the code*): no threshold separates them, so the Prior method
     # reports the residual without a warning
     residual_warning=None,
+    # each start's pose: the encoder's feature refined briefly, then the whole refinement
+    search_iterations=50,
 )
