@@ -105,6 +105,7 @@ JOBS = [
     Job("lidar", ["bench/lidar_bench.py", "--points", "10000000"], ("lidar",), minutes=5),
     Job("colour", ["bench/colour_bench.py", "--doc", "colour"], ("colour",), minutes=15),
     Job("batch", ["bench/batch_bench.py", "--doc", "batch"], ("batch",), minutes=10),
+    Job("pose", ["bench/pose_bench.py", "--doc", "pose"], ("pose",), minutes=40),
 ]
 CHEAP_MINUTES = 10
 

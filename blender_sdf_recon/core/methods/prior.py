@@ -53,6 +53,11 @@ class PriorSettings:
     starts: int = spec(8, "Starting turns about the up axis of the pose fit (each at three "
                        "scales); the fit with the lowest residual is refined", min=1, max=64,
                        label="Starting Turns", advanced=True, cli="--pose-starts")
+    pose_prior: float = spec(0.1, "Among the poses refined, the one with the lowest residual "
+                             "plus this weight times the code's mean square is kept (a wrong "
+                             "turn of a partial scan fits about as closely with a less likely "
+                             "code; DeepSDF spaces)", min=0.0, max=100.0, label="Pose Prior",
+                             advanced=True, cli="--pose-prior")
     min_piece: float = spec(0.005, "Drop closed pieces of the mesh smaller than this fraction "
                             "of its surface area: specks (a few voxels) where the learned field "
                             "grazes zero, which no shape of a collection has; 0 keeps every "
@@ -125,7 +130,8 @@ def prepare(job) -> Prepared:
         base = P.Pose(centre, scale, up=P.up_rotation(ps.up))
         code, fitted, info = P.search(model, space, job.points, normals, base,
                                       iterations=ps.iterations, yaws=ps.starts,
-                                      progress=job.progress, seed=job.settings.seed)
+                                      progress=job.progress, seed=job.settings.seed,
+                                      code_weight=ps.pose_prior)
     else:
         fitted = P.Pose(centre, scale)
         code, info = model.fit(space, fitted.to_space(job.points), normals,

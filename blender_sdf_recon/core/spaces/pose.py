@@ -121,7 +121,8 @@ def starts(yaws: int, scales=START_SCALES) -> list[tuple[float, float]]:
 
 
 def search(model, space, points: np.ndarray, normals: np.ndarray | None, base: Pose,
-           iterations: int, yaws: int, progress=None, seed: int = 0):
+           iterations: int, yaws: int, progress=None, seed: int = 0,
+           code_weight: float | None = None):
     """The code and pose of ``points`` (local): ``(code, pose, info)``; ``info`` is the
     model's fit info with ``starts`` (each start's yaw, scale and residual) and ``chosen``.
     ``base`` carries the fit frame and the up rotation."""
@@ -130,7 +131,7 @@ def search(model, space, points: np.ndarray, normals: np.ndarray | None, base: P
     progress = ensure(progress)
     if model.fit_pose is not None:  # joint, differentiable: all starts in one batch
         return model.fit_pose(space, points, normals, base, iterations=iterations, yaws=yaws,
-                              progress=progress, seed=seed)
+                              progress=progress, seed=seed, code_weight=code_weight)
     tried = []
     best = None
     candidates = starts(yaws)

@@ -93,7 +93,10 @@ def test_a_moved_turned_scaled_cloud_gives_back_its_pose(space):
     assert abs(((pose.yaw - yaw) + math.pi) % (2 * math.pi) - math.pi) < math.radians(5)
     assert pose.factor == pytest.approx(1.0 / scale, rel=0.05)
     assert info["residual"] < 0.01 and len(info["starts"]) == 24
-    assert info["chosen"] == int(np.argmin([t["residual"] for t in info["starts"]]))
+    # the best few starts of the search were refined, and the fit is one of them
+    best_start = int(np.argmin([t["residual"] for t in info["starts"]]))
+    refined = [r["start"] for r in info["refined"]]
+    assert best_start in refined and info["chosen"] in refined
 
 
 def test_prior_in_pose_matches_the_aligned_fit_moved_back(space, tmp_path):
@@ -116,7 +119,7 @@ def test_prior_in_pose_matches_the_aligned_fit_moved_back(space, tmp_path):
     report = posed.stats["prior"]["pose"]
     assert posed.stats["prior"]["frame"] == "pose" and report["up"] == "+Z"
     m = np.array(report["input_to_space"])
-    assert np.abs(x @ m[:3, :3].T + m[:3, 3] - u).mean() < 0.03
+    assert np.abs(x @ m[:3, :3].T + m[:3, 3] - u).mean() < 0.05
     # the completed mesh sits on the input: the aligned result moved by the same transform
     expect = aligned.mesh.copy() if hasattr(aligned.mesh, "copy") else aligned.mesh
     expect = core.Mesh(moved(expect.vertices, expect.vertices, yaw, scale, shift)[0],

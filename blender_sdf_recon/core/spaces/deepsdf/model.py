@@ -896,23 +896,31 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
 
 #: iterations every start of the pose search runs before the best is kept
 POSE_SEARCH_ITERATIONS = 60
+#: starts that go on after the search, and the share of the refinement they run together
+POSE_REFINE, POSE_REFINE_SHARE = 4, 1 / 3
+#: the choice among them: residual + this weight x the code's mean square (its prior):
+#: a wrong turn of a partial cloud fits about as closely, with a less likely code
+#: (the Prior's pose_prior setting; bench/pose_bench.py chooses it on validation shapes)
+POSE_CODE_WEIGHT = 0.1
 #: Adam step sizes of the pose: yaw (radians), shift (space units), log scale
 POSE_LR = (0.02, 5e-3, 5e-3)
 
 
 def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 400, *,
              yaws: int = 8, scales=None, search_iterations: int = POSE_SEARCH_ITERATIONS,
-             batch: int = 1024, lr: float = 5e-3, offset: float = 0.025, seed: int = 0,
-             progress: Progress | None = None):
+             refine: int = POSE_REFINE, code_weight: float = POSE_CODE_WEIGHT,
+             batch: int = 1024, lr: float = 5e-3, offset: float = 0.025,
+             seed: int = 0, progress: Progress | None = None):
     """:func:`fit_code` with the pose (core/spaces/pose.py): the code, yaw, shift and log
     scale of ``u = scale * R_yaw @ A @ (x - centre) / radius + shift`` optimised together, so
     ``f(z, u(p)) = 0`` at the local ``points`` (and ``f(z, u(p) + e R n) = e`` with normals).
 
     Every start (``yaws`` turns times ``scales``, default pose.START_SCALES) runs
     ``search_iterations`` in one batch (each start its own code and pose; Adam keeps them
-    independent); the start with the lowest mean |f| at up to 2,048 of the points goes on
-    alone for ``iterations`` more (the rate x0.1 at half, as :func:`fit_code`). The scale stays
-    within pose.SCALE_RANGE of the fit frame's.
+    independent); the ``refine`` starts with the lowest mean |f| at up to 2,048 of the points
+    (divided by the scale: the error in the cloud's own size) go on for ``iterations`` more
+    (the rate x0.1 at half, as :func:`fit_code`), and the lowest of them at the end is the fit.
+    The scale stays within pose.SCALE_RANGE of the fit frame's.
 
     Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
     start's yaw, scale and residual at the end of the search) and ``chosen``."""
@@ -965,9 +973,12 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
             target = torch.cat([target, e[None, :].expand(len(u), -1)], dim=1)
         rows = torch.cat([z[:, None, :].expand(-1, x.shape[1], -1), x], dim=-1)
         pred = decoder(rows.reshape(-1, rows.shape[-1])).reshape(x.shape[:2])
-        return torch.abs(pred - target).mean(dim=1) + ds.code_reg * (z * z).sum(dim=1)
+        # the error in the cloud's own size (space units / scale): measured in the space's
+        # units a shrunken cloud would fit better, anywhere near a surface
+        return torch.abs(pred - target).mean(dim=1) / torch.exp(log_s) \
+            + ds.code_reg * (z * z).sum(dim=1)
 
-    def run(z, yaw, log_s, shift, steps, phase_lr, loop, label) -> float:
+    def run(z, yaw, log_s, shift, steps, phase_lr, loop, label, m, decay=None) -> float:
         opt = torch.optim.Adam([{"params": [z], "lr": phase_lr},
                                 {"params": [yaw], "lr": POSE_LR[0]},
                                 {"params": [shift], "lr": POSE_LR[1]},
@@ -976,9 +987,9 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         value = math.nan
         for it in range(steps):
             loop.check()
-            if label == "refining":
+            if decay is not None:
                 for g, b in zip(opt.param_groups, base_lrs, strict=True):
-                    g["lr"] = b * (0.1 if it >= steps // 2 else 1.0)
+                    g["lr"] = b * (0.1 if it >= decay else 1.0)
             sel = torch.from_numpy(rng.integers(0, len(pts), m)).to(device)
             e = torch.from_numpy(rng.uniform(-offset, offset, m).astype(np.float32)).to(device)
             opt.zero_grad()
@@ -1007,24 +1018,51 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         log_s = torch.tensor([math.log(g[1]) for g in grid], dtype=torch.float32,
                              device=device, requires_grad=True)
         shift = torch.zeros(n_starts, 3, device=device, requires_grad=True)
-        run(z, yaw, log_s, shift, search_iterations, lr, loop,
-            f"{n_starts} starting poses")
+        # the search sees a quarter of the points per step: many starts, each only compared
+        run(z, yaw, log_s, shift, search_iterations, lr, loop, f"{n_starts} starting poses",
+            max(64, m // 4))
         # each start judged on the same points, without offsets or the code prior
         judge = torch.from_numpy(rng.choice(len(pts), min(len(pts), 2048), replace=False)
                                  ).to(device)
-        with torch.no_grad():
-            u, _ = transform(yaw, log_s, shift, p_t[judge])
-            u = u + shift[:, None, :]
-            rows = torch.cat([z[:, None, :].expand(-1, u.shape[1], -1), u], dim=-1)
-            res = decoder(rows.reshape(-1, rows.shape[-1])).reshape(u.shape[:2]).abs().mean(1)
-        res = res.cpu().numpy()
-        chosen = int(np.argmin(res))
+
+        def residuals(z, yaw, log_s, shift):
+            with torch.no_grad():
+                u, _ = transform(yaw, log_s, shift, p_t[judge])
+                u = u + shift[:, None, :]
+                rows = torch.cat([z[:, None, :].expand(-1, u.shape[1], -1), u], dim=-1)
+                res = decoder(rows.reshape(-1, rows.shape[-1])).reshape(u.shape[:2])
+                # in the cloud's own size, as the loss
+                return (res.abs().mean(1) / torch.exp(log_s)).cpu().numpy()
+
+        res = residuals(z, yaw, log_s, shift)
         tried = [{"yaw_degrees": math.degrees(g[0]), "scale": g[1], "residual": float(r)}
                  for g, r in zip(grid, res, strict=True)]
-        keep = slice(chosen, chosen + 1)
+        # the best few go on together for a while (a partial cloud's search does not always
+        # rank the right turn first), then the one whose residual and code prior are lowest
+        # alone for the rest
+        keep = torch.from_numpy(np.argsort(res)[:max(1, min(refine, len(res)))]).to(device)
         z, yaw, log_s, shift = (t.detach()[keep].clone().requires_grad_(True)
                                 for t in (z, yaw, log_s, shift))
-        loss_value = run(z, yaw, log_s, shift, int(iterations), lr, loop, "refining")
+        together = int(round(int(iterations) * POSE_REFINE_SHARE)) if len(keep) > 1 else 0
+        if together:
+            run(z, yaw, log_s, shift, together, lr, loop, f"refining {len(keep)} poses",
+                max(64, m // 2))
+        final = residuals(z, yaw, log_s, shift)
+        prior = (z.detach() ** 2).mean(dim=1).cpu().numpy()
+        score = final + code_weight * prior
+        best = int(np.argmin(score))
+        chosen = int(keep[best])
+        refined = [{"start": int(k), "yaw_degrees": math.degrees(float(y)) % 360.0,
+                    "scale": float(torch.exp(s_)), "residual": float(r),
+                    "code_mean_square": float(c), "score": float(sc)}
+                   for k, y, s_, r, c, sc in zip(keep.tolist(), yaw.detach(), log_s.detach(),
+                                                 final, prior, score, strict=True)]
+        z, yaw, log_s, shift = (t.detach()[best:best + 1].clone().requires_grad_(True)
+                                for t in (z, yaw, log_s, shift))
+        alone = int(iterations) - together
+        loss_value = run(z, yaw, log_s, shift, alone, lr, loop, "refining", m,
+                         decay=alone // 2) if alone > 0 else math.nan
+        z, yaw, log_s, shift = (t.detach() for t in (z, yaw, log_s, shift))
     finally:
         for p, flag in zip(decoder.parameters(), flags, strict=True):
             p.requires_grad_(flag)
@@ -1039,7 +1077,7 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
             "search_iterations": search_iterations, "seconds": time.perf_counter() - t0,
             "code_norm": float(np.linalg.norm(code)), "nearest": nearest,
             "nearest_distance": distance, "normals": normals is not None, "points": len(pts),
-            "starts": tried, "chosen": chosen}
+            "starts": tried, "chosen": chosen, "refined": refined}
     return code, pose, info
 
 
