@@ -129,3 +129,28 @@ def test_prior_in_pose_matches_the_aligned_fit_moved_back(space, tmp_path):
     assert got["chamfer_l1"] < 0.02 * diag, got
     assert np.abs(posed.mesh.vertices.mean(axis=0) - expect.vertices.mean(axis=0)).max() \
         < 0.05 * diag
+
+
+def test_a_model_without_a_joint_fit_is_searched_over_the_starts():
+    """ONet, SAP and IM-NET spaces fit (or encode) the cloud at every start's pose and keep
+    the start with the lowest residual: here a 'space' that is one exact shape."""
+    from types import SimpleNamespace
+
+    f = normalised(shape(0))[0]
+    calls = []
+
+    def fit(space, u, n, iterations=0, progress=None, seed=0):
+        calls.append(iterations)
+        return "code", {"residual": float(np.abs(f(u)).mean())}
+
+    model = SimpleNamespace(fit_pose=None, fit=fit, search_iterations=5)
+    u, n = shapes.sample(f, 800, seed=1, bound=1.0)
+    # a start's pose exactly: the search's grid holds yaw 90 degrees and scale 0.8
+    x, _ = moved(u / 0.8, n, math.radians(90.0), 1.0, np.zeros(3))
+    base = P.Pose(np.zeros(3), 1.0)  # the true map is then u = 0.8 R(90) x
+    code, pose, info = P.search(model, None, x, n, base, iterations=20, yaws=4)
+    assert math.degrees(pose.yaw) == pytest.approx(90.0) and pose.scale == pytest.approx(0.8)
+    assert len(info["starts"]) == 12 and info["chosen"] == int(np.argmin(
+        [t["residual"] for t in info["starts"]]))
+    assert calls == [5] * 12 + [20]  # a short fit per start, then the whole fit at the best
+    assert np.allclose(pose.to_space(x), u, atol=1e-9)
