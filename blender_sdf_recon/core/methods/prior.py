@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SDFReconError
+from ..spaces.pose import POSE_PRIOR
 from ..spec import device_spec, spec
 from . import Method, Prepared
 
@@ -53,10 +54,10 @@ class PriorSettings:
     starts: int = spec(8, "Starting turns about the up axis of the pose fit (each at three "
                        "scales); the fit with the lowest residual is refined", min=1, max=64,
                        label="Starting Turns", advanced=True, cli="--pose-starts")
-    pose_prior: float = spec(0.1, "Among the poses refined, the one with the lowest residual "
-                             "plus this weight times the code's mean square is kept (a wrong "
-                             "turn of a partial scan fits about as closely with a less likely "
-                             "code; DeepSDF spaces)", min=0.0, max=100.0, label="Pose Prior",
+    pose_prior: float = spec(POSE_PRIOR, "Among the poses refined, the one with the lowest "
+                             "residual plus this weight times the code's mean square is kept "
+                             "(a wrong turn of a partial scan fits about as closely with a less "
+                             "likely code; DeepSDF spaces)", min=0.0, max=100.0, label="Pose Prior",
                              advanced=True, cli="--pose-prior")
     min_piece: float = spec(0.005, "Drop closed pieces of the mesh smaller than this fraction "
                             "of its surface area: specks (a few voxels) where the learned field "

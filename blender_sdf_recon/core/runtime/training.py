@@ -68,6 +68,13 @@ class Loop:
         """Raise :class:`~..progress.Cancelled` if the job was cancelled."""
         self._check()
 
+    def batches(self, order, batch: int, steps: int):
+        """The rows of each of ``steps`` batches of ``batch`` from ``order`` (an epoch's
+        permutation), checking for a cancel before each."""
+        for b in range(steps):
+            self.check()
+            yield order[b * batch:(b + 1) * batch]
+
     def update(self, fraction: float | None = None, **kw) -> None:
         """Move the bar now (``fraction`` of the run; default: the steps done)."""
         self._report(self.phase, self.step / self.total_steps if fraction is None else fraction,

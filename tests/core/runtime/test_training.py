@@ -85,3 +85,13 @@ def test_a_cancelled_epoch_records_nothing_and_report_and_check_can_be_replaced(
     loop.check()
     assert calls == [("training", 1 / 3), "check"]
     assert math.isnan(Loop().running)
+
+
+def test_batches_slice_the_order_and_check_before_each():
+    rec = Recorder()
+    loop = Loop(rec, total_steps=3)
+    assert [list(b) for b in loop.batches([5, 4, 3, 2, 1, 0, 9], 2, 3)] == [[5, 4], [3, 2], [1, 0]]
+    assert rec.checks == 3
+    rec.cancel()
+    with pytest.raises(Cancelled):
+        next(loop.batches([1, 2], 1, 2))

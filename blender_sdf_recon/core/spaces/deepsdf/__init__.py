@@ -41,12 +41,10 @@ def fit(space, points, normals=None, iterations=400, progress=None, seed=0):
 
 def fit_pose(space, points, normals, base, iterations=400, yaws=8, progress=None, seed=0,
              code_weight=None):
-    from .model import POSE_CODE_WEIGHT
     from .model import fit_pose as fit
 
     return fit(space, points, normals, base, iterations=iterations, yaws=yaws,
-               progress=progress, seed=seed,
-               code_weight=POSE_CODE_WEIGHT if code_weight is None else code_weight)
+               progress=progress, seed=seed, code_weight=code_weight)
 
 
 def field(space, code, progress=None):

@@ -898,17 +898,13 @@ def fit_code(space: Space, points, normals=None, iterations: int = 400, *,
 POSE_SEARCH_ITERATIONS = 60
 #: starts that go on after the search, and the share of the refinement they run together
 POSE_REFINE, POSE_REFINE_SHARE = 4, 1 / 3
-#: the choice among them: residual + this weight x the code's mean square (its prior):
-#: a wrong turn of a partial cloud fits about as closely, with a less likely code
-#: (the Prior's pose_prior setting; bench/pose_bench.py chooses it on validation shapes)
-POSE_CODE_WEIGHT = 0.1
 #: Adam step sizes of the pose: yaw (radians), shift (space units), log scale
 POSE_LR = (0.02, 5e-3, 5e-3)
 
 
 def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 400, *,
              yaws: int = 8, scales=None, search_iterations: int = POSE_SEARCH_ITERATIONS,
-             refine: int = POSE_REFINE, code_weight: float = POSE_CODE_WEIGHT,
+             refine: int = POSE_REFINE, code_weight: float | None = None,
              batch: int = 1024, lr: float = 5e-3, offset: float = 0.025,
              seed: int = 0, progress: Progress | None = None):
     """:func:`fit_code` with the pose (core/spaces/pose.py): the code, yaw, shift and log
@@ -920,7 +916,9 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     independent); the ``refine`` starts with the lowest mean |f| at up to 2,048 of the points
     (divided by the scale: the error in the cloud's own size) go on for ``iterations`` more
     (the rate x0.1 at half, as :func:`fit_code`), and the lowest of them at the end is the fit.
-    The scale stays within pose.SCALE_RANGE of the fit frame's.
+    The choice among them: residual + ``code_weight`` (default pose.POSE_PRIOR) x the code's
+    mean square (its prior): a wrong turn of a partial cloud fits about as closely, with a less
+    likely code. The scale stays within pose.SCALE_RANGE of the fit frame's.
 
     Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
     start's yaw, scale and residual at the end of the search) and ``chosen``."""
@@ -949,6 +947,7 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
             raise SDFReconError("the normals must be finite, non-zero and match the points.")
         n0 = (n0 / length) @ base.up.T
     grid = P.starts(int(yaws), scales)
+    code_weight = P.POSE_PRIOR if code_weight is None else float(code_weight)
     lo, hi = (math.log(v) for v in P.SCALE_RANGE)
     p_t = torch.from_numpy(u0.astype(np.float32)).to(device)
     n_t = None if n0 is None else torch.from_numpy(n0.astype(np.float32)).to(device)

@@ -716,9 +716,7 @@ def train_space(data: list[ShapeVoxels], names: list[str], s: IMNetSettings, pro
                 encoder.train()
                 decoder.train()
                 order = rng.permutation(len(data))
-                for b in range(steps_per_epoch):
-                    loop.check()
-                    idx = order[b * batch:(b + 1) * batch]
+                for b, idx in enumerate(loop.batches(order, batch, steps_per_epoch)):
                     z = encoder(_volumes(torch, data, idx, device))
                     x, y, w, owner = batcher.rows(idx, rng)
                     pred = decoder(torch.cat([z[owner], x], dim=1)).squeeze(-1)

@@ -533,9 +533,7 @@ def train_space(meshes, samples, names, s: ONetSettings, progress=None,
             encoder.train()
             decoder.train()
             order = rng.permutation(len(names))
-            for b in range(steps_per_epoch):
-                loop.check()
-                idx = order[b * batch:(b + 1) * batch]
+            for idx in loop.batches(order, batch, steps_per_epoch):
                 clouds = torch.from_numpy(training_clouds(samplers, s, epoch, idx)).to(device)
                 q, occ = (torch.from_numpy(a).to(device) for a in
                           _queries(samples, idx, s.points_per_shape, rng))

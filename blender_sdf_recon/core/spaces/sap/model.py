@@ -580,9 +580,7 @@ def train_space(collection, names, s: SapNetSettings, progress=None, targets=Non
         with loop.epoch():
             net.train()
             order = rng.permutation(len(names))
-            for b in range(steps_per_epoch):
-                loop.check()
-                idx = order[b * batch:(b + 1) * batch]
+            for idx in loop.batches(order, batch, steps_per_epoch):
                 clouds = np.stack([input_cloud(meshes[i], s.input_points, s.noise,
                                                cloud_seed(s.seed, epoch, int(i)))[0]
                                    for i in idx])
