@@ -99,6 +99,7 @@ def test_a_moved_turned_scaled_cloud_gives_back_its_pose(space):
     assert best_start in refined and info["chosen"] in refined
 
 
+@pytest.mark.slow  # two whole reconstructions: the full tier
 def test_prior_in_pose_matches_the_aligned_fit_moved_back(space, tmp_path):
     path = space.save(tmp_path / "space.safetensors")
     f = normalised(shape(2))[0]
