@@ -45,20 +45,22 @@ def _progress(ns):
 
 def cmd_collection_generate(ns) -> int:
     from .core.data import collection
+    split = spec.from_arguments(collection.SplitSettings, ns, "split.")
     t0 = time.perf_counter()
-    coll = collection.generate(ns.family, ns.count, ns.seed, ns.out,
-                               test_fraction=ns.test_fraction, progress=_progress(ns),
-                               overwrite=ns.overwrite, val_fraction=ns.val_fraction,
+    coll = collection.generate(ns.family, ns.count, split.seed, ns.out,
+                               test_fraction=split.test_fraction, progress=_progress(ns),
+                               overwrite=ns.overwrite, val_fraction=split.val_fraction,
                                **({"resolution": ns.resolution} if ns.resolution else {}))
     return _print_collection(ns, coll, time.perf_counter() - t0)
 
 
 def cmd_collection_import(ns) -> int:
     from .core.data import collection
+    split = spec.from_arguments(collection.SplitSettings, ns, "split.")
     t0 = time.perf_counter()
-    coll = collection.import_folder(ns.source, ns.out, test_fraction=ns.test_fraction,
-                                    seed=ns.seed, progress=_progress(ns),
-                                    overwrite=ns.overwrite, val_fraction=ns.val_fraction)
+    coll = collection.import_folder(ns.source, ns.out, test_fraction=split.test_fraction,
+                                    seed=split.seed, progress=_progress(ns),
+                                    overwrite=ns.overwrite, val_fraction=split.val_fraction)
     return _print_collection(ns, coll, time.perf_counter() - t0)
 
 
@@ -338,13 +340,10 @@ def cmd_space_info(ns) -> int:
 
 def cmd_evaluate_set(ns) -> int:
     from .core.eval import setmetrics
-    for flag, value, least in (("--samples", ns.samples, 1), ("--seed", ns.seed, 0)):
-        if value < least:
-            raise core.SDFReconError(f"{flag} is {value}; give a whole number of at least "
-                                     f"{least}.")
-    result = setmetrics.evaluate_dirs(ns.generated, ns.reference, samples=ns.samples,
-                                      seed=ns.seed, progress=_progress(ns),
-                                      max_memory_gb=ns.max_memory_gb)
+    st = spec.from_arguments(setmetrics.SetEvaluationSettings, ns, "set.")
+    result = setmetrics.evaluate_dirs(ns.generated, ns.reference, samples=st.samples,
+                                      seed=st.seed, progress=_progress(ns),
+                                      max_memory_gb=st.max_memory_gb)
     if ns.json:
         print(json.dumps(result, default=lambda v: v if not isinstance(v, Path) else str(v)))
     else:
@@ -432,7 +431,8 @@ def _output_flags(parser, what: str = "a JSON summary") -> None:
 
 def add_parsers(sub) -> None:
     from .core import spaces
-    from .core.data import families
+    from .core.data import collection, families
+    from .core.eval import setmetrics
     col = sub.add_parser("collection", help="make a shape collection (for shape spaces)",
                          description="A collection: closed meshes normalised to the unit "
                                      "sphere with a fixed train/test split and a manifest, "
@@ -441,20 +441,13 @@ def add_parsers(sub) -> None:
     gen = csub.add_parser("generate", help="procedural shapes of a built-in family")
     gen.add_argument("--family", required=True, choices=list(families.FAMILIES))
     gen.add_argument("--count", type=int, required=True, help="number of shapes")
-    gen.add_argument("--seed", type=int, default=0, help="seed of the family's parameters and "
-                     "of the split (default: 0)")
     gen.add_argument("--resolution", type=int, default=None, help="marching-cubes grid of each "
                      "shape (default: the family's)")
     imp = csub.add_parser("import", help="a folder of your meshes (.ply .obj .stl .off)")
     imp.add_argument("source", help="folder of meshes")
-    imp.add_argument("--seed", type=int, default=0, help="seed of the split (default: 0)")
     for p, func in ((gen, cmd_collection_generate), (imp, cmd_collection_import)):
         p.add_argument("--out", "-o", required=True, help="the collection folder to write")
-        p.add_argument("--test-fraction", type=float, default=0.2,
-                       help="share of shapes held out for testing (default: 0.2)")
-        p.add_argument("--val-fraction", type=float, default=0.0,
-                       help="share of shapes held out for validation: for choosing settings, "
-                            "neither trained on nor tested (default: 0)")
+        spec.add_arguments(p, collection.SplitSettings, "split.")
         p.add_argument("--overwrite", action="store_true", help="replace a collection there")
         _output_flags(p)
         p.set_defaults(func=func)
@@ -526,10 +519,7 @@ def add_parsers(sub) -> None:
                                     "folder with a collection.json contributes its test split.")
     es.add_argument("generated", help="folder of generated or reconstructed meshes")
     es.add_argument("--reference", required=True, help="folder of reference meshes")
-    es.add_argument("--samples", type=int, default=2048, help="points per mesh (default: 2048)")
-    es.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
-    es.add_argument("--max-memory-gb", type=float, default=8.0, help="refuse --samples whose "
-                    "estimated memory exceeds this (default: 8)")
+    spec.add_arguments(es, setmetrics.SetEvaluationSettings, "set.")
     _output_flags(es, "one JSON object")
     es.set_defaults(func=cmd_evaluate_set)
 

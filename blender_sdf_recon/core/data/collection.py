@@ -77,6 +77,7 @@ from ..io.pointio import read_mesh, write_mesh
 from ..io.safeio import TEMP_SUFFIX, TEMP_TAG, FolderLock, atomic_write, temp_prefix, write_error
 from ..meshing.mesh import Mesh, sample_surface
 from ..progress import CheckOnly, ensure
+from ..spec import seed_spec, spec
 from .families import (
     DEFAULT_RESOLUTION,
     FAMILIES,
@@ -636,6 +637,20 @@ def _write_json(path: Path, data: dict, sweep_stale: bool = True) -> None:
     with atomic_write(path, "w", newline="\n", sweep_stale=sweep_stale) as fh:
         json.dump(data, fh, indent=1, allow_nan=False)
         fh.write("\n")
+
+
+@dataclass
+class SplitSettings:
+    """How ``collection generate`` and ``collection import`` split the shapes (their options are
+    generated from these fields; :func:`_check_fractions` adds that the two leave shapes to
+    train on)."""
+
+    test_fraction: float = spec(0.2, "Share of shapes held out for testing", min=0.0,
+                                max=0.99, label="Test Fraction")
+    val_fraction: float = spec(0.0, "Share of shapes held out for validation: for choosing "
+                               "settings, neither trained on nor tested", min=0.0, max=0.99,
+                               label="Validation Fraction")
+    seed: int = seed_spec("Seed of the split (and of a generated family's parameters)")
 
 
 def _check_count(count, what: str, most: int) -> int:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -37,9 +38,22 @@ import numpy as np
 from ..errors import SDFReconError
 from ..meshing.mesh import Mesh, sample_surface
 from ..progress import ensure
+from ..spec import seed_spec, spec
 
 #: points sampled on each mesh unless told otherwise (the count the literature uses)
 DEFAULT_SET_SAMPLES = 2048
+
+
+@dataclass
+class SetEvaluationSettings:
+    """What ``evaluate-set`` takes (its options are generated from these fields)."""
+
+    # no maximum: the memory estimate bounds it (max_memory_gb)
+    samples: int = spec(DEFAULT_SET_SAMPLES, "Points sampled on each mesh", min=1,
+                        label="Samples")
+    seed: int = seed_spec("Sampling seed")
+    max_memory_gb: float = spec(8.0, "Refuse sample counts whose estimated memory exceeds "
+                                "this", min=0.01, max=1e6, label="Memory Limit (GB)")
 
 #: keys of the metrics in :func:`evaluate_sets`'s result, in the order tables show them
 SET_METRIC_KEYS = ["cov_l1", "mmd_l1", "one_nna_l1", "cov_l2", "mmd_l2", "one_nna_l2"]

@@ -167,10 +167,13 @@ def prepare(job) -> Prepared:
     if flat.size <= MAX_REPORTED_CODE:  # a latent code; not a feed-forward model's point set
         stats["prior"]["code"] = [float(v) for v in flat]
     limit = model.residual_warning
-    if limit is not None and not residual <= limit:
+    # judged in the cloud's own size (its fit frame's units): a pose that shrank the cloud
+    # would otherwise make it look nearer than it is
+    judged = residual / fitted.scale
+    if limit is not None and not judged <= limit:
         stats["method_warning"] = (
             f"the cloud is far from the shape space: the fitted surface misses the points by "
-            f"{residual:.3f} on average, in units of the space's unit sphere (shapes like the "
+            f"{judged:.3f} on average, in units of the space's unit sphere (shapes like the "
             f"training ones "
             f"stay under {limit}); the mesh shows the nearest shape the space knows")
 

@@ -918,7 +918,8 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     (the rate x0.1 at half, as :func:`fit_code`), and the lowest of them at the end is the fit.
     The choice among them: residual + ``code_weight`` (default pose.POSE_PRIOR) x the code's
     mean square (its prior): a wrong turn of a partial cloud fits about as closely, with a less
-    likely code. The scale stays within pose.SCALE_RANGE of the fit frame's.
+    likely code. The scale stays within pose.SCALE_RANGE of the fit frame's. Without normals
+    only the turn is fitted (the fit frame's centre and scale kept).
 
     Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
     start's yaw, scale and residual at the end of the search) and ``chosen``."""
@@ -946,6 +947,11 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         if n0.shape != pts.shape or not np.isfinite(n0).all() or not (length > 0).all():
             raise SDFReconError("the normals must be finite, non-zero and match the points.")
         n0 = (n0 / length) @ base.up.T
+    # without normals nothing stops a fit from shrinking the cloud onto any patch of surface
+    # (points scattered through a ball fitted a sofa that way): only the turn is fitted
+    turn_only = n0 is None
+    if turn_only:
+        scales = (1.0,)
     grid = P.starts(int(yaws), scales)
     code_weight = P.POSE_PRIOR if code_weight is None else float(code_weight)
     lo, hi = (math.log(v) for v in P.SCALE_RANGE)
@@ -980,8 +986,8 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     def run(z, yaw, log_s, shift, steps, phase_lr, loop, label, m, decay=None) -> float:
         opt = torch.optim.Adam([{"params": [z], "lr": phase_lr},
                                 {"params": [yaw], "lr": POSE_LR[0]},
-                                {"params": [shift], "lr": POSE_LR[1]},
-                                {"params": [log_s], "lr": POSE_LR[2]}])
+                                {"params": [shift], "lr": 0.0 if turn_only else POSE_LR[1]},
+                                {"params": [log_s], "lr": 0.0 if turn_only else POSE_LR[2]}])
         base_lrs = [g["lr"] for g in opt.param_groups]
         value = math.nan
         for it in range(steps):
