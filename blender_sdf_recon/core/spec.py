@@ -154,25 +154,22 @@ def add_argument(group, f, dest: str) -> None:
     group.add_argument(option(f.name, meta), **kwargs)
 
 
-def add_arguments(parser, cls, prefix: str, skip=()) -> None:
+def add_arguments(parser, cls, prefix: str) -> None:
     """One option per field of settings dataclass ``cls`` (see :func:`add_argument`), stored
     as ``prefix + name``."""
     for f, _meta in iter_fields(cls):
-        if f.name not in skip:
-            add_argument(parser, f, prefix + f.name)
+        add_argument(parser, f, prefix + f.name)
 
 
-def from_arguments(cls, ns, prefix: str, **given):
-    """A ``cls`` from the options :func:`add_arguments` added: its defaults, then ``given``,
-    then every option given, each checked (a refusal names the option)."""
-    values = dict(given)
-    for f, _meta in iter_fields(cls):
+def from_arguments(cls, ns, prefix: str):
+    """A ``cls`` from the options :func:`add_arguments` added: its defaults, and every option
+    given, checked (a refusal names the option)."""
+    values = {}
+    for f, meta in iter_fields(cls):
         value = getattr(ns, prefix + f.name, None)
         if value is not None:
+            check_value(f.name, value, f.default, meta, called=option(f.name, meta))
             values[f.name] = value
-    for f, meta in iter_fields(cls):
-        if f.name in values:
-            check_value(f.name, values[f.name], f.default, meta, called=option(f.name, meta))
     return cls(**values)
 
 

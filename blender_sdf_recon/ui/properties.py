@@ -157,14 +157,6 @@ def _field_property(cls, name: str):
     return make_property(f, f.metadata)
 
 
-def _eval_property(name: str):
-    """An IntProperty for one field of the evaluation settings (its default, range, text)."""
-    f = EvaluationSettings.__dataclass_fields__[name]
-    meta = f.metadata
-    return IntProperty(name=meta.get("label", name), default=f.default, min=int(meta["min"]),
-                       max=int(meta["max"]), description=meta.get("help", ""))
-
-
 #: the panel's own state beside the settings
 _top = {}
 _top.update({
@@ -195,8 +187,8 @@ _top.update({
         name="F-score τ %", default=100 * EVALUATION.tau_rel, min=0.001, max=100.0,
         description="F-score distance threshold, in percent of the reference's bounding-box "
                     "diagonal"),
-    "metric_samples": _eval_property("samples"),
-    "emd_samples": _eval_property("emd_samples"),
+    "metric_samples": _field_property(EvaluationSettings, "samples"),
+    "emd_samples": _field_property(EvaluationSettings, "emd_samples"),
     "figure_path": StringProperty(name="Figure", subtype="FILE_PATH", **_PATH, default="",
                                   description="Where Render Comparison writes its PNG"),
     "figure_engine": EnumProperty(name="Engine", default="WORKBENCH",

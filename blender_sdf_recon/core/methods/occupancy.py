@@ -316,11 +316,10 @@ def _train(torch, points, normals, settings, progress, box) -> Occupancy:
                                  detail=f"step {loop.step + 1:,} of {total_steps:,}")
             if shown is not None:
                 history["train"].append(shown)
-    step = loop.step
     decoder.eval()
     gradient = _gradient_scale(torch, decoder, p_norm, device)
     timings["training"] = time.perf_counter() - t0
-    history.update({"steps": step, "epochs": epochs, "final_loss": history["train"][-1]
+    history.update({"steps": loop.step, "epochs": epochs, "final_loss": history["train"][-1]
                     if history["train"] else float("nan"), "device": str(device),
                     "transition_width": 1.0 / gradient if gradient > 0 else None,
                     "timings": timings})

@@ -105,12 +105,20 @@ def check(settings) -> None:
 
 
 def make_grid(points, settings, origin):
-    """The grid covers the space's unit sphere (where the completed shape can be), padded."""
+    """The grid covers the space's unit sphere (where the completed shape can be), padded;
+    with the pose frame a provisional one over the fit frame's, replaced after the fit."""
+    from ..spaces.pose import Pose
+
+    return sphere_grid(Pose(*frame(points, settings, origin)), settings)
+
+
+def sphere_grid(pose, settings):
+    """A grid over the space's unit sphere seen from the input through ``pose``, padded."""
     from ..meshing.grid import make_grid as make
 
-    centre, scale = frame(points, settings, origin)
-    r = scale * (1.0 + settings.padding)
-    return make(np.stack([centre - r, centre + r]), settings.resolution, 0.0)
+    middle = pose.to_local(np.zeros((1, 3)))[0]
+    r = (1.0 + settings.padding) * pose.units
+    return make(np.stack([middle - r, middle + r]), settings.resolution, 0.0)
 
 
 def prepare(job) -> Prepared:
@@ -157,12 +165,7 @@ def prepare(job) -> Prepared:
     if ps.frame == "pose":
         stats["prior"]["pose"] = fitted.report(job.origin) | {
             "residual": residual, "starts": info.get("starts"), "up": ps.up}
-        # the space's unit sphere, where the completed shape can be, seen from the input
-        r = (1.0 + job.settings.padding) * units
-        middle = fitted.to_local(np.zeros((1, 3)))[0]
-        from ..meshing.grid import make_grid as make
-
-        grid = make(np.stack([middle - r, middle + r]), job.settings.resolution, 0.0)
+        grid = sphere_grid(fitted, job.settings)
     flat = np.asarray(code, dtype=np.float64).ravel()
     if flat.size <= MAX_REPORTED_CODE:  # a latent code; not a feed-forward model's point set
         stats["prior"]["code"] = [float(v) for v in flat]

@@ -151,7 +151,9 @@ def search(model, space, points: np.ndarray, normals: np.ndarray | None, base: P
         if best is None or residual < best[0]:
             best = (residual, pose, code, info, i)
     _, pose, code, info, chosen = best
-    if iterations > model.search_iterations:  # the rest of the fit from the chosen pose
+    # the rest of the fit from the chosen pose (a model that only encodes, ONet or SAP, has
+    # its whole fit already)
+    if model.search_iterations and iterations > model.search_iterations:
         code, info = model.fit(space, pose.to_space(points), pose.directions_to_space(normals),
                                iterations=iterations, progress=progress, seed=seed)
     info = dict(info, starts=tried, chosen=chosen)

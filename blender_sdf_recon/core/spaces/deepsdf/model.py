@@ -914,15 +914,16 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     Every start (``yaws`` turns times ``scales``, default pose.START_SCALES) runs
     ``search_iterations`` in one batch (each start its own code and pose; Adam keeps them
     independent); the ``refine`` starts with the lowest mean |f| at up to 2,048 of the points
-    (divided by the scale: the error in the cloud's own size) go on for ``iterations`` more
-    (the rate x0.1 at half, as :func:`fit_code`), and the lowest of them at the end is the fit.
-    The choice among them: residual + ``code_weight`` (default pose.POSE_PRIOR) x the code's
-    mean square (its prior): a wrong turn of a partial cloud fits about as closely, with a less
-    likely code. The scale stays within pose.SCALE_RANGE of the fit frame's. Without normals
-    only the turn is fitted (the fit frame's centre and scale kept).
+    (divided by the scale: the error in the cloud's own size) go on together for
+    POSE_REFINE_SHARE of ``iterations``; the one with the lowest residual + ``code_weight``
+    (default pose.POSE_PRIOR) x the code's mean square (its prior: a wrong turn of a partial
+    cloud fits about as closely, with a less likely code) runs the rest alone (the rate x0.1 at
+    half, as :func:`fit_code`). The scale stays within pose.SCALE_RANGE of the fit frame's.
+    Without normals only the turn is fitted (the fit frame's centre and scale kept).
 
     Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
-    start's yaw, scale and residual at the end of the search) and ``chosen``."""
+    start's yaw, scale and residual at the end of the search), ``refined`` (those that went on,
+    with their residual, code mean square and score) and ``chosen``."""
     from .. import pose as P
 
     torch = load_torch()
@@ -961,16 +962,16 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     t0 = time.perf_counter()
 
     def transform(yaw, log_s, shift, x):
-        """x (m, 3) -> (S, m, 3) for every start's pose."""
+        """x (m, 3) -> (S, m, 3) in every start's pose, and the starts' turns (S, 3, 3)."""
         c, s = torch.cos(yaw), torch.sin(yaw)
         zero, one = torch.zeros_like(c), torch.ones_like(c)
         rot = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1),
                            torch.stack([zero, zero, one], -1)], -2)  # (S, 3, 3)
-        return torch.exp(log_s)[:, None, None] * torch.einsum("sij,mj->smi", rot, x), rot
+        u = torch.exp(log_s)[:, None, None] * torch.einsum("sij,mj->smi", rot, x)
+        return u + shift[:, None, :], rot
 
     def losses(z, yaw, log_s, shift, sel, e):
         u, rot = transform(yaw, log_s, shift, p_t[sel])
-        u = u + shift[:, None, :]
         x, target = u, torch.zeros(u.shape[:2], device=device)
         if n_t is not None:
             nu = torch.einsum("sij,mj->smi", rot, n_t[sel])
@@ -1012,8 +1013,6 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         p.requires_grad_(False)
     decoder.eval()
     try:
-        from ...runtime.training import Loop
-
         loop = Loop(progress, search_iterations + int(iterations), phase="fitting", every=10)
         n_starts = len(grid)
         z0 = rng.normal(0.0, ds.code_std, ds.latent_dim).astype(np.float32)
@@ -1033,7 +1032,6 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         def residuals(z, yaw, log_s, shift):
             with torch.no_grad():
                 u, _ = transform(yaw, log_s, shift, p_t[judge])
-                u = u + shift[:, None, :]
                 rows = torch.cat([z[:, None, :].expand(-1, u.shape[1], -1), u], dim=-1)
                 res = decoder(rows.reshape(-1, rows.shape[-1])).reshape(u.shape[:2])
                 # in the cloud's own size, as the loss

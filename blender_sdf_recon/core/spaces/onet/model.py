@@ -548,13 +548,12 @@ def train_space(meshes, samples, names, s: ONetSettings, progress=None,
             on_epoch(epoch, loop.seconds,
                      Space(encoder, decoder, np.zeros((len(names), s.latent_dim), np.float32),
                            names, s, history, device))
-    step, train_seconds = loop.step, loop.seconds
     t0 = time.perf_counter()
     recalibrate(encoder, decoder, samplers, samples, s, device, rng, progress)
     history["recalibrate_seconds"] = time.perf_counter() - t0
-    history["seconds"] = train_seconds
+    history["seconds"] = loop.seconds
     history["shapes"] = len(names)
-    history["steps"] = step
+    history["steps"] = loop.step
     history["device"] = str(device)
     encoder.eval()
     decoder.eval()
