@@ -515,6 +515,9 @@ def _e57_scan(p: Path, lib, data3d, index: int, size: int, attributes: bool) -> 
                              f"nor spherical coordinates (its fields: "
                              f"{', '.join(list(fields)[:12])}). Export the positions.")
     bits = sum(_field_bits(lib, child) for child in fields.values())
+    if count < 0:  # libE57 passes a negative recordCount through
+        raise InputFileError(p, f"scan {index + 1} says it holds {count:,} points: its XML is "
+                             "wrong. Export it again.")
     if count and (bits == 0 or count * bits > 8 * size):
         raise InputFileError(p, f"scan {index + 1} says it holds {count:,} points of at least "
                              f"{bits} bits each, more than the file's {size:,} bytes can: the "
@@ -622,6 +625,10 @@ def _e57_read_scan(p: Path, lib, imf, scan: _E57Scan, out: dict, filled: int, do
                 raise InputFileError(p, f"scan {scan.index + 1} ends after {seen:,} of the "
                                      f"{scan.count:,} points it declares: the file is damaged."
                                      " Export it again.")
+            if seen + got > scan.count:  # libE57 read past the count the header declares
+                raise InputFileError(p, f"scan {scan.index + 1} holds more points than the "
+                                     f"{scan.count:,} it declares: the file is damaged. "
+                                     "Export it again.")
             seen += got
             a, b, c = (buffers[name][:got] for name in scan.coords)
             xyz = local[:got]

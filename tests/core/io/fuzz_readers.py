@@ -41,6 +41,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # lidar_files, the LAS/E57 writers
 
+from lidar_files import E57Pages  # noqa: E402 - after the path it is found on
+
 TOKENS = [b"nan", b"-nan", b"inf", b"-inf", b"1e309", b"-1", b"0", b"-2147483648",
           b"4294967295", b"99999999999999999999", b"0x10", b"1,5", b"--", b"e", b".", b"+",
           b"\xff\xfe", b"#", b"\t", b"\r", b"\x00", b"1e-400", b"3.4e38", b"  "]
@@ -222,49 +224,20 @@ def mutate(data: bytes, rng: random.Random) -> bytes:
     return bytes(data)
 
 
-E57_PAGE, E57_PAYLOAD = 1024, 1020
-_CRC32C = []
-for _byte in range(256):
-    for _ in range(8):
-        _byte = (_byte >> 1) ^ 0x82F63B78 if _byte & 1 else _byte >> 1
-    _CRC32C.append(_byte)
-
-
-def _crc32c(data: bytes) -> int:
-    crc = 0xFFFFFFFF
-    for byte in data:
-        crc = _CRC32C[(crc ^ byte) & 0xFF] ^ (crc >> 8)
-    return crc ^ 0xFFFFFFFF
-
-
 def mutate_e57(data: bytes, rng: random.Random) -> bytes:
     """An E57 file mutated *inside* its checksummed pages: libE57 refuses any page whose
     CRC-32C fails, so plain byte mutations never reach its XML parser or its point decoder.
-    The logical bytes (each 1024-byte page less its checksum) are mutated, the XML section
-    (most cases: counts, limits, names, structure) or the binary sections, then paged again
-    with fresh checksums and the header's lengths updated."""
-    logical = bytearray(b"".join(data[i:i + E57_PAYLOAD] for i in range(0, len(data), E57_PAGE)))
-    if len(logical) < 48:
-        return mutate(data, rng)
-    xml_physical, xml_length = struct.unpack_from("<QQ", logical, 24)
-    xml_at = xml_physical - 4 * (xml_physical // E57_PAGE)
-    if not 48 <= xml_at <= xml_at + xml_length <= len(logical):
+    The logical bytes are mutated (``lidar_files.E57Pages``), the XML section (most cases:
+    counts, limits, names, structure) or the binary sections, then paged again with fresh
+    checksums and the header's lengths updated."""
+    pages = E57Pages.of(data)
+    if pages is None:
         return mutate(data, rng)
     if rng.random() < 0.7:
-        xml = mutate(bytes(logical[xml_at:xml_at + xml_length]), rng)
-        logical[xml_at:xml_at + xml_length] = xml
-        struct.pack_into("<Q", logical, 32, len(xml))
+        pages.xml = mutate(pages.xml, rng)
     else:  # the binary sections, their length kept (the XML's offsets stay right)
-        body = mutate(bytes(logical[48:xml_at]), rng)[:xml_at - 48]
-        logical[48:xml_at] = body + bytes(xml_at - 48 - len(body))
-    logical += bytes(-len(logical) % E57_PAYLOAD)
-    pages = len(logical) // E57_PAYLOAD
-    struct.pack_into("<Q", logical, 16, pages * E57_PAGE)
-    out = bytearray()
-    for i in range(pages):
-        page = bytes(logical[i * E57_PAYLOAD:(i + 1) * E57_PAYLOAD])
-        out += page + struct.pack(">I", _crc32c(page))
-    return bytes(out)
+        pages.body = mutate(pages.body, rng)
+    return pages.bytes()
 
 
 def read(kind: str, path: Path, case: int):

@@ -4,7 +4,10 @@ them)."""
 
 from __future__ import annotations
 
+import struct
 import uuid
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -55,12 +58,15 @@ def write_e57(path, scans: list[dict]):
     ``normals`` (``nor:`` extension), ``invalid`` (N,) states."""
     from pye57 import libe57 as lib
 
+    def guid(part: str) -> str:  # the same file for the same name, so a seeded fuzz repeats
+        return f"{{{uuid.uuid5(uuid.NAMESPACE_URL, f'{Path(path).name}/{part}')}}}"
+
     imf = lib.ImageFile(str(path), "w")
     imf.extensionsAdd("", lib.E57_V1_0_URI)
     imf.extensionsAdd("nor", NOR_URI)
     root = imf.root()
     root.set("formatName", lib.StringNode(imf, "ASTM E57 3D Imaging Data File"))
-    root.set("guid", lib.StringNode(imf, f"{{{uuid.uuid4()}}}"))
+    root.set("guid", lib.StringNode(imf, guid("file")))
     root.set("versionMajor", lib.IntegerNode(imf, 1))
     root.set("versionMinor", lib.IntegerNode(imf, 0))
     root.set("coordinateMetadata", lib.StringNode(imf, ""))
@@ -69,7 +75,7 @@ def write_e57(path, scans: list[dict]):
     data3d = lib.VectorNode(root.get("data3D"))
     for index, scan in enumerate(scans):
         node = lib.StructureNode(imf)
-        node.set("guid", lib.StringNode(imf, f"{{{uuid.uuid4()}}}"))
+        node.set("guid", lib.StringNode(imf, guid(f"scan {index}")))
         node.set("name", lib.StringNode(imf, f"scan {index}"))
         if "rotation" in scan or "translation" in scan:
             pose = lib.StructureNode(imf)
@@ -129,3 +135,77 @@ def write_e57(path, scans: list[dict]):
             writer.close()
     imf.close()
     return path
+
+
+# ---- editing an E57 file inside its checksummed pages
+
+E57_PAGE, E57_PAYLOAD = 1024, 1020
+_CRC32C = []
+for _byte in range(256):
+    for _ in range(8):
+        _byte = (_byte >> 1) ^ 0x82F63B78 if _byte & 1 else _byte >> 1
+    _CRC32C.append(_byte)
+
+
+def _crc32c(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc = _CRC32C[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+@dataclass
+class E57Pages:
+    """An E57 file's logical bytes (each 1024-byte page less its CRC-32C), split into the
+    binary sections (``body``, after the 48-byte header) and the XML section, so a test can
+    edit either and page the file again (``bytes()``: fresh checksums, the header's lengths
+    updated). libE57 refuses a page whose checksum fails, so an edit must be made this way to
+    reach its XML parser or its point decoder."""
+
+    logical: bytearray
+    xml_at: int
+    xml_length: int
+
+    @classmethod
+    def of(cls, data: bytes) -> E57Pages | None:
+        """The pages of ``data``, or None where it has no E57 header and XML section."""
+        logical = bytearray(b"".join(data[i:i + E57_PAYLOAD]
+                                     for i in range(0, len(data), E57_PAGE)))
+        if len(logical) < 48:
+            return None
+        xml_physical, xml_length = struct.unpack_from("<QQ", logical, 24)
+        xml_at = xml_physical - 4 * (xml_physical // E57_PAGE)
+        if not 48 <= xml_at <= xml_at + xml_length <= len(logical):
+            return None
+        return cls(logical, xml_at, xml_length)
+
+    @property
+    def xml(self) -> bytes:
+        return bytes(self.logical[self.xml_at:self.xml_at + self.xml_length])
+
+    @xml.setter
+    def xml(self, text: bytes) -> None:
+        self.logical[self.xml_at:self.xml_at + self.xml_length] = text
+        self.xml_length = len(text)
+        struct.pack_into("<Q", self.logical, 32, len(text))
+
+    @property
+    def body(self) -> bytes:
+        return bytes(self.logical[48:self.xml_at])
+
+    @body.setter
+    def body(self, data: bytes) -> None:
+        """The binary sections, cut or padded with zeros to their length (the XML's offsets
+        into them stay right)."""
+        size = self.xml_at - 48
+        self.logical[48:self.xml_at] = data[:size] + bytes(size - len(data[:size]))
+
+    def bytes(self) -> bytes:
+        logical = self.logical + bytes(-len(self.logical) % E57_PAYLOAD)
+        pages = len(logical) // E57_PAYLOAD
+        struct.pack_into("<Q", logical, 16, pages * E57_PAGE)
+        out = bytearray()
+        for i in range(pages):
+            page = bytes(logical[i * E57_PAYLOAD:(i + 1) * E57_PAYLOAD])
+            out += page + struct.pack(">I", _crc32c(page))
+        return bytes(out)

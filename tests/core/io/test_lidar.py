@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 from conftest import ROOT
-from lidar_files import UTM_OFFSETS, UTM_SCALES, write_e57, write_las
+from lidar_files import UTM_OFFSETS, UTM_SCALES, E57Pages, write_e57, write_las
 
 from blender_sdf_recon import core
 from blender_sdf_recon.core.cloud import attributes as attrs
@@ -344,6 +344,28 @@ def test_damaged_e57_is_one_sentence(tmp_path, damage, fragment):
         core.read_points(path, require_normals=False)
     text = str(err.value)
     assert text.startswith("good.e57: ") and fragment in text and "\n" not in text
+
+
+@pytest.mark.parametrize("count", [b"-1", b"31", b"29", b"0"])
+def test_e57_with_a_wrong_record_count(tmp_path, small_chunks, count):
+    """A scan whose XML declares another number of points than its binary section holds (the
+    fuzzer's case 3854: recordCount -1 beside a scan of 30 made the buffers one point short)
+    is one sentence, or, where the count is smaller, reads that many points."""
+    xyz = np.random.default_rng(3).normal(size=(30, 3))
+    path = write_e57(tmp_path / "count.e57", [dict(xyz=xyz), dict(xyz=xyz + 5)])
+    pages = E57Pages.of(path.read_bytes())
+    xml = pages.xml.replace(b'recordCount="30"', b'recordCount="' + count + b'"', 1)
+    assert xml != pages.xml
+    pages.xml = xml
+    path.write_bytes(pages.bytes())
+    try:
+        cloud = core.read_points(path, require_normals=False)
+    except InputFileError as err:
+        text = str(err)
+        assert text.startswith("count.e57: ") and "\n" not in text and "Export it again" in text
+    else:  # fewer declared than written: the declared ones, then the second scan
+        assert int(count) < 30
+        assert len(cloud.points) == int(count) + 30
 
 
 def test_e57_without_points_or_scans(tmp_path):
