@@ -8,6 +8,7 @@
                                                 # made by other code or settings, then --write
     .venv/bin/python bench/docs.py --run all    # the same for every job (many hours on 2 cores)
     .venv/bin/python bench/docs.py --run repair tangent --force   # these, even if current
+    .venv/bin/python bench/docs.py --changes HEAD~3   # every record cell that changed since
 
 Each bench writes its section of docs/benchmarks.md and a record, ``bench/results/<section>.json``
 (the tables cell by cell, the machine, the day, the command and the hash of the code: see
@@ -181,6 +182,75 @@ def record_files(job: Job, code: str) -> None:
     safeio.write_json(RESULTS / f"{job.name}.json", record)
 
 
+def changed_cells(old: dict, new: dict) -> list[tuple[str, str, str, str]]:
+    """(row, column, before, after) for every cell of ``new``'s tables whose value differs
+    from the cell of ``old`` with the same row (its first cells, as ``cell`` matches them) and
+    column; a row or column ``old`` lacks has '–' before it. Rows are keyed by as many first
+    cells as needed to tell them apart, the way a citation names them."""
+    def keyed(record):
+        out = {}
+        for t, table in enumerate(record.get("tables", [])):
+            rows = table["rows"]
+            for cells in rows:
+                width = 1
+                while width < len(cells) and sum(r[:width] == cells[:width] for r in rows) > 1:
+                    width += 1
+                for at, header in enumerate(table["headers"][width:], start=width):
+                    out[(t, " :: ".join(cells[:width]), header)] = cells[at]
+        return out
+
+    before, after = keyed(old), keyed(new)
+    return [(row, column, before.get((t, row, column), "–"), value)
+            for (t, row, column), value in after.items()
+            if before.get((t, row, column)) != value]
+
+
+def markdown_tables(text: str) -> list[dict]:
+    """The pipe tables of a markdown text, as a record's ``tables``."""
+    tables, lines = [], text.splitlines()
+    for i, line in enumerate(lines[:-1]):
+        if line.startswith("|") and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", lines[i + 1].strip()):
+            split = lambda row: [c.strip() for c in row.strip().strip("|").split("|")]  # noqa: E731
+            rows = []
+            for row in lines[i + 2:]:
+                if not row.startswith("|"):
+                    break
+                rows.append(split(row))
+            tables.append({"headers": split(line), "rows": rows})
+    return tables
+
+
+def _at(rev: str, name: str) -> str | None:
+    shown = subprocess.run(["git", "show", f"{rev}:{name}"], cwd=ROOT, capture_output=True,
+                           text=True)
+    return shown.stdout if shown.returncode == 0 else None
+
+
+def changes(rev: str) -> str:
+    """Markdown: every record cell that differs from the record committed at ``rev`` (the
+    before/after a closing note owes its readers), a record new since ``rev`` named as such.
+    A command that writes files (a figure) is compared by the tables of its .md files."""
+    lines = []
+    for path in sorted(RESULTS.glob("*.json")):
+        new = json.loads(path.read_text())
+        if "section" not in new:  # a bench's own raw data beside its record
+            continue
+        committed = _at(rev, path.relative_to(ROOT).as_posix())
+        if committed is None:
+            lines.append(f"- **{path.stem}**: new record ({new.get('measured')})")
+            continue
+        old = json.loads(committed)
+        for name in new.get("files", {}):
+            if name.endswith(".md") and (ROOT / name).exists():
+                new.setdefault("tables", []).extend(markdown_tables((ROOT / name).read_text()))
+                old.setdefault("tables", []).extend(markdown_tables(_at(rev, name) or ""))
+        diff = changed_cells(old, new)
+        if diff:
+            lines.append(f"- **{path.stem}** ({len(diff)} cells): " + "; ".join(
+                f"{row} / {column}: {a} → {b}" for row, column, a, b in diff))
+    return "\n".join(lines) or "no record changed"
+
+
 # ---- the docs
 
 
@@ -279,7 +349,12 @@ def main(argv=None) -> int:
                         help="rerun these jobs ('cheap': those of at most "
                              f"{CHEAP_MINUTES} minutes; 'all'), then --write")
     parser.add_argument("--force", action="store_true", help="rerun even current records")
+    parser.add_argument("--changes", metavar="REV",
+                        help="print every record cell that differs from git revision REV's")
     ns = parser.parse_args(argv)
+    if ns.changes:
+        print(changes(ns.changes))
+        return 0
     current = code_hash()  # the package's alone; each job adds its own scripts
     if ns.run:
         names = {j.name for j in JOBS}

@@ -33,6 +33,8 @@ from pathlib import Path
 
 from common import ROOT, table, update_doc
 
+from blender_sdf_recon.core.io import safeio
+
 INSTALL = textwrap.dedent("""
     import os, sys, time, json
     root = sys.argv[-2]
@@ -240,7 +242,7 @@ def main(argv=None) -> int:
               "installs": installs, "installer": installer, "when": time.strftime("%Y-%m-%d")}
     results = ROOT / "bench" / "results"
     results.mkdir(parents=True, exist_ok=True)
-    (results / "torch_bundle.json").write_text(json.dumps(record, indent=1))
+    safeio.write_json(results / "torch_bundle.json", record)  # whole, or the old one
     text = render(record)
     print(text)
     if not args.no_doc:

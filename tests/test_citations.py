@@ -71,3 +71,20 @@ def test_a_row_whose_first_cells_repeat_is_named_by_several(tmp_path, monkeypatc
     assert "says 3.14" in D.problems_in("x.md", text.replace("3.14<", "0.01<"))[0]
     # the first row of that cloud when only its first cell is given
     assert D.problems_in("x.md", '<!-- cite:n "bunny" "s" -->0.01<!-- /cite -->') == []
+
+
+def test_changes_name_every_cell_that_moved():
+    """--changes REV's before/after: cells keyed by row (as many first cells as tell the rows
+    apart, the way a citation names them) and column; a new row's cells have '–' before."""
+    old = {"tables": [{"headers": ["shape", "method", "s", "faces"], "rows": [
+        ["bunny", "ours", "1.0", "10"], ["bunny", "open3d", "2.0", "12"]]}]}
+    new = {"tables": [{"headers": ["shape", "method", "s", "faces"], "rows": [
+        ["bunny", "ours", "1.5", "10"], ["bunny", "open3d", "2.0", "12"],
+        ["torus", "ours", "0.5", "8"]]}]}
+    assert D.changed_cells(old, new) == [("bunny :: ours", "s", "1.0", "1.5"),
+                                         ("torus", "method", "–", "ours"),
+                                         ("torus", "s", "–", "0.5"),
+                                         ("torus", "faces", "–", "8")]
+    assert D.changed_cells(new, new) == []
+    text = "x\n\n| a | b |\n|---|:---:|\n| 1 | 2 |\n| 3 | 4 |\n\nafter\n"
+    assert D.markdown_tables(text) == [{"headers": ["a", "b"], "rows": [["1", "2"], ["3", "4"]]}]
