@@ -57,7 +57,9 @@ def test_zip_layout_and_manifest(addon_zip):
     assert 'id = "blender_sdf_recon"' in manifest and 'blender_version_min = "4.2.0"' in manifest
     assert 'blender_version_max = "5.4.0"' in manifest
     assert 'platforms = ["linux-x64"]' in manifest
-    assert "files = " in manifest and "network" not in manifest.split("[permissions]")[1]
+    permissions = manifest.split("[permissions]")[1].split("\n[")[0]
+    assert "files = " in permissions
+    assert "network = " in permissions  # the PyTorch installer's pip (issue 30)
 
 
 def _extension_tool():
