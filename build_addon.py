@@ -157,6 +157,14 @@ def _pip_download(args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True)
 
 
+def _no_match(proc: subprocess.CompletedProcess) -> bool:
+    """Whether pip failed because the index has no such wheel (its answer), not for another
+    reason (no network, a crash) that must not be remembered as one."""
+    text = (proc.stderr or "") + (proc.stdout or "")
+    return any(answer in text for answer in ("No matching distribution found",
+                                             "Could not find a version", "ResolutionImpossible"))
+
+
 def _target_args(platform: str, python: str, abi: str, torch: bool = True) -> list[str]:
     args = ["--python-version", python, "--implementation", "cp", "--abi", abi]
     for tag in (TORCH_PLATFORMS.get(platform, PLATFORMS[platform]) if torch
@@ -209,6 +217,12 @@ def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
                   flush=True)
             proc = _pip_download(args + [f"torch=={version}"])
             torch_wheels = sorted(target.glob("torch-*.whl"))
+            if proc.returncode != 0 and not _no_match(proc):
+                # not the registry's answer (offline, a proxy, a crash): say what pip said and
+                # remember nothing, so the next build asks again
+                raise SystemExit(f"could not ask the registry for PyTorch {version} for "
+                                 f"{platform}, Python {python}: pip exited {proc.returncode}: "
+                                 f"{(proc.stderr or proc.stdout).strip()[-800:]}")
             if proc.returncode != 0 or not torch_wheels:
                 reason = (f"the registry has no PyTorch {version} wheel for Python {python} on "
                           f"{platform}")
