@@ -94,6 +94,15 @@ JOBS = [
                              "--seeds", "0", "1", "2", "--shape", shape, "--doc",
                              f"dense-{shape}"], (f"dense-{shape}",), minutes=12)
       for shape in ("torus", "thin_figure")],
+    # how the quality and the cost move with the grid, per shape: one cloud each, every
+    # resolution from half of Open3D's depth 10 to 1.5 times it beside the automatic one (the
+    # evidence for, or against, a rule that stops refining where quality stops improving)
+    *[Job(f"resolution-{shape}", ["bench/dense_bench.py", "--points", "1000000",
+                                  *(["--shape", shape] if shape != "bunny" else []),
+                                  "--skip-open3d", "--no-floor", "--rows", "defaults=",
+                                  *(f"r{r}=--resolution {r}" for r in (512, 768, 1024, 1536)),
+                                  "--doc", f"resolution-{shape}"], (f"resolution-{shape}",),
+          minutes=9) for shape in ("bunny", "torus", "thin_figure")],
     Job("dense10m", ["bench/dense_bench.py", "--points", "10000000", "--seed", "2", "--depths",
                      "11", "--no-floor", "--doc", "dense10m"], ("dense10m",), minutes=40),
     Job("run_all", ["bench/run_all.py"], ("fast_vs_reference", "neural_reference",
