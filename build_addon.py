@@ -87,6 +87,18 @@ EXCLUDE_DIRS = {"__pycache__"}
 EXCLUDE_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 
 
+def _write_marker(path: Path, text: str) -> None:
+    """Writes a cache marker (a "no wheel" verdict, the dependency list) whole or not at all: the
+    text goes to a temporary file that replaces ``path`` only when written, so a build killed
+    mid-write leaves no empty marker that the next build would read as the registry's answer."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def download_wheels(platform: str, cache: Path) -> list[Path]:
     """The bundled wheels for ``platform``, for every Python in :data:`PYTHONS` (pure-Python
     wheels once)."""
@@ -113,8 +125,8 @@ def download_formats(platform: str, cache: Path) -> tuple[list[Path], dict]:
                                       "--dest", str(target), *pins])
                 have = sorted(target.glob("*.whl"))
                 if proc.returncode != 0 or len(have) < len(pins):
-                    none.write_text(f"the registry has no {pins[0]} wheel for Python {python} "
-                                    f"on {platform}")
+                    _write_marker(none, f"the registry has no {pins[0]} wheel for Python {python} "
+                                        f"on {platform}")
             if none.exists():
                 missing.setdefault(package, {})[python] = none.read_text()
                 continue
@@ -229,7 +241,7 @@ def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
                 if platform == "macos-x64":
                     reason += " (PyTorch has published no Intel-Mac builds since 2.2)"
                 missing[python] = reason
-                rejected.write_text(reason + "\n")
+                _write_marker(rejected, reason + "\n")
                 continue
         torch_wheel = torch_wheels[-1]
         requirements = wheel_requirements(torch_wheel, platform, python)
@@ -239,7 +251,7 @@ def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
             reason = (f"the registry has only PyTorch's CUDA build for Python {python} on "
                       f"{platform} ({torch_wheel.name} needs {names}: several GB), no CPU wheel")
             missing[python] = reason
-            rejected.write_text(reason + "\n")
+            _write_marker(rejected, reason + "\n")
             torch_wheel.unlink()  # hundreds of MB that no zip will carry
             continue
         deps_done = target / "deps.done"
@@ -249,7 +261,7 @@ def download_torch(platform: str, cache: Path) -> tuple[list[Path], dict, dict]:
             if proc.returncode != 0:
                 raise SystemExit(f"could not download PyTorch's dependencies for {platform}, "
                                  f"Python {python}: {proc.stderr.strip()[-800:]}")
-            deps_done.write_text("\n".join(requirements) + "\n")
+            _write_marker(deps_done, "\n".join(requirements) + "\n")
         if any(w.name.startswith("numpy-") for w in target.glob("*.whl")):
             raise SystemExit("refusing to bundle numpy (Blender ships its own)")
         have[python] = torch_wheel.name

@@ -47,3 +47,31 @@ def test_the_registrys_no_is_remembered_as_the_reason(build_addon, tmp_path, mon
     assert set(missing) == set(build_addon.PYTHONS)
     assert all("no PyTorch" in why and "Intel-Mac" in why for why in missing.values())
     assert len(list(tmp_path.rglob("no-cpu-wheel.txt"))) == len(build_addon.PYTHONS)
+
+
+def test_a_build_killed_while_writing_the_reason_leaves_no_marker(build_addon, tmp_path,
+                                                                   monkeypatch):
+    """The "no wheel" marker is written whole or not at all: a write cut off halfway (the
+    process killed, the disk full) must not leave a short marker that the next build would read
+    as the registry's answer, and the next build must ask the registry again."""
+    from pathlib import Path
+
+    real_write = Path.write_text
+
+    def cut_off(self, text, *args, **kwargs):
+        real_write(self, text[: len(text) // 2], *args, **kwargs)
+        raise KeyboardInterrupt("killed while writing")
+
+    monkeypatch.setattr(build_addon, "_pip_download",
+                        _pip(1, "ERROR: No matching distribution found for torch==2.13.0"))
+    monkeypatch.setattr(Path, "write_text", cut_off)
+    with pytest.raises(KeyboardInterrupt):
+        build_addon.download_torch("macos-x64", tmp_path)
+    monkeypatch.setattr(Path, "write_text", real_write)
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()], "debris of the cut-off write"
+    asked = []
+    monkeypatch.setattr(build_addon, "_pip_download", lambda args: asked.append(args) or
+                        subprocess.CompletedProcess(args, 1, "", "ERROR: No matching "
+                                                    "distribution found for torch==2.13.0"))
+    build_addon.download_torch("macos-x64", tmp_path)
+    assert asked, "the next build did not ask the registry again"
