@@ -109,6 +109,11 @@ JOBS = [
                                           "generalisation", "speed", "poisson"), minutes=70),
     Job("spaces", ["bench/space_bench.py"], ("spaces",), minutes=60),
     Job("imnet-ablation", ["bench/imnet_ablation.py"], ("imnet-ablation",), minutes=40),
+    # the chairs' check of the two recipes that differ by the inside weight (IM-NET's option)
+    Job("imnet-ablation-chair", ["bench/imnet_ablation.py", "--collection", "out/bench/imnet/chair",
+                                 "--out", "out/bench/imnet/ablation-chair.json", "--section",
+                                 "imnet-ablation-chair", "--only", "1", "4"],
+        ("imnet-ablation-chair",), minutes=15),
     Job("imnet", ["bench/imnet_bench.py"], ("imnet",), minutes=90),
     Job("compare", ["bench/compare_bench.py", "--doc"], ("compare",), minutes=90),
     Job("torch-bundle", ["bench/torch_bundle_bench.py"], ("torch-bundle",), minutes=30),
