@@ -88,15 +88,12 @@ EXCLUDE_SUFFIXES = {".pyc", ".pyo", ".blend1"}
 
 
 def _write_marker(path: Path, text: str) -> None:
-    """Writes a cache marker (a "no wheel" verdict, the dependency list) whole or not at all: the
-    text goes to a temporary file that replaces ``path`` only when written, so a build killed
-    mid-write leaves no empty marker that the next build would read as the registry's answer."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Writes a cache marker (a "no wheel" verdict, the dependency list) whole or not at all, so
+    a build killed mid-write leaves no short marker that the next build would read as the
+    registry's answer: the package's own atomic writer."""
+    from blender_sdf_recon.core.io import safeio
+
+    safeio.write_text(path, text)
 
 
 def download_wheels(platform: str, cache: Path) -> list[Path]:

@@ -54,20 +54,19 @@ def test_a_build_killed_while_writing_the_reason_leaves_no_marker(build_addon, t
     """The "no wheel" marker is written whole or not at all: a write cut off halfway (the
     process killed, the disk full) must not leave a short marker that the next build would read
     as the registry's answer, and the next build must ask the registry again."""
-    from pathlib import Path
+    import os
 
-    real_write = Path.write_text
+    real_fsync = os.fsync
 
-    def cut_off(self, text, *args, **kwargs):
-        real_write(self, text[: len(text) // 2], *args, **kwargs)
+    def killed(fd):  # the text is in the file, the marker not yet in place
         raise KeyboardInterrupt("killed while writing")
 
     monkeypatch.setattr(build_addon, "_pip_download",
                         _pip(1, "ERROR: No matching distribution found for torch==2.13.0"))
-    monkeypatch.setattr(Path, "write_text", cut_off)
+    monkeypatch.setattr(os, "fsync", killed)
     with pytest.raises(KeyboardInterrupt):
         build_addon.download_torch("macos-x64", tmp_path)
-    monkeypatch.setattr(Path, "write_text", real_write)
+    monkeypatch.setattr(os, "fsync", real_fsync)
     assert not [p for p in tmp_path.rglob("*") if p.is_file()], "debris of the cut-off write"
     asked = []
     monkeypatch.setattr(build_addon, "_pip_download", lambda args: asked.append(args) or
