@@ -247,3 +247,42 @@ def _entry_script():
 #: the code as this process found it when it started (a record made by a long run names the
 #: code that ran, not what the files hold when it ends)
 CODE_AT_START = code_hash(_entry_script())
+#: the package's code alone when this process started (what a trained space depends on, that
+#: another bench may reuse)
+PACKAGE_AT_START = code_hash()
+
+
+def load_resumable(path) -> dict:
+    """The results a bench cached at ``path`` (JSON) to resume an interrupted run: reused only
+    when the same code made them (``CODE_AT_START``: the package and the bench's own scripts);
+    otherwise an empty dict, so that everything is trained and measured afresh, with a line
+    saying so. A resumed table is then this code's result, not an older one's."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    results = json.loads(path.read_text(encoding="utf-8"))
+    if results.get("_code") != CODE_AT_START:
+        print(f"({path}: made by code {results.get('_code')}, this is {CODE_AT_START}: "
+              f"starting afresh)", flush=True)
+        return {}
+    return results
+
+
+def save_resumable(path, results: dict) -> None:
+    """Write ``results`` for :func:`load_resumable` (atomically, with the code's hashes)."""
+    from blender_sdf_recon.core.io import safeio
+
+    results["_code"], results["_package"] = CODE_AT_START, PACKAGE_AT_START
+    safeio.write_json(Path(path), results, default=float)
+
+
+def same_package(path) -> bool:
+    """Whether the results cached at ``path`` (by any bench) were made by the package as it is
+    now: a space file another bench trained is reused only then."""
+    import json
+
+    path = Path(path)
+    return path.is_file() and json.loads(path.read_text(encoding="utf-8")).get(
+        "_package") == PACKAGE_AT_START

@@ -7,7 +7,8 @@ collection of the shape-space benches (56 train, 16 test, 8 validation; made whe
 Everything is the command's (``core/eval/compare.py``): each model trained with its fast preset in
 ``out/bench/compare/sofa/models/`` (or reused from there), every test sofa's 3,000-point cloud
 with noise σ, the per-shape methods on the same clouds, the figures. Results are cached in
-``out/bench/compare/sofa/results.json``, so a second run only adds what is missing. ``--doc``
+``out/bench/compare/sofa/results.json``, so a second run only adds what is missing (what other
+code left there is removed first). ``--doc``
 writes the table, the figure link and the training times into docs/benchmarks.md (section
 ``compare``) and copies the first figure to docs/figures/compare_spaces.png.
 """
@@ -15,8 +16,17 @@ writes the table, the figure link and the training times into docs/benchmarks.md
 from __future__ import annotations
 
 import argparse
+import shutil
 
-from common import ROOT, SOFAS, bench_collection, isolate_blender_profile, update_doc
+from common import (
+    ROOT,
+    SOFAS,
+    bench_collection,
+    isolate_blender_profile,
+    load_resumable,
+    save_resumable,
+    update_doc,
+)
 from PIL import Image
 
 from blender_sdf_recon.core.eval import compare
@@ -34,6 +44,12 @@ def main() -> None:
     ap.add_argument("--doc", action="store_true")
     ns = ap.parse_args()
     coll = bench_collection(SOFAS)
+    # the command reuses the models and results it finds in OUT: only those this code made
+    marker = OUT.parent / "sofa.code.json"
+    if OUT.exists() and not load_resumable(marker):
+        shutil.rmtree(OUT)
+    OUT.mkdir(parents=True, exist_ok=True)
+    save_resumable(marker, {"out": str(OUT)})
     report = compare.run(coll, ns.models, ns.noise, ns.methods, OUT, shapes=ns.shapes,
                          echo=print)
     md = (OUT / "table.md").read_text()

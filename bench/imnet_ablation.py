@@ -22,14 +22,13 @@ out/bench/imnet/ablation.json; the table goes to docs/benchmarks.md (section
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
-from common import ROOT, SOFAS, bench_collection, table, update_doc  # noqa: E402
+from common import ROOT, SOFAS, bench_collection, load_resumable, save_resumable, table, update_doc  # noqa: E402
 
 from blender_sdf_recon.core.spaces.imnet import model as imnet  # noqa: E402
 
@@ -118,7 +117,7 @@ def main() -> None:
     ns = ap.parse_args()
     out = Path(ns.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    results = json.loads(out.read_text()) if out.is_file() else {}
+    results = load_resumable(out)  # {} when other code made it: all afresh
     # runs of the first version measured the band points only (no "volume" flag); they are
     # made again
     coll_dir = Path(ns.collection)
@@ -137,7 +136,7 @@ def main() -> None:
         results[key] = run(name, overrides, progressive, train, test, ns.budget, points)
         print(f"{name}: {time.perf_counter() - t0:.0f} s, final test loss "
               f"{results[key]['curve'][-1][2]:.4f}", flush=True)
-        out.write_text(json.dumps(results, indent=1))
+        save_resumable(out, results)
     rows = []
     done = [results[f"{n}|{ns.budget}"] for n, _, _ in RECIPES
             if results.get(f"{n}|{ns.budget}", {}).get("volume")]

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import fcntl
-import json
 import sys
 import time
 from pathlib import Path
@@ -45,7 +44,16 @@ from scipy import ndimage
 from skimage import measure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, SOFAS, bench_collection, table, update_doc  # noqa: E402
+from common import (  # noqa: E402
+    ROOT,
+    SOFAS,
+    bench_collection,
+    load_resumable,
+    same_package,
+    save_resumable,
+    table,
+    update_doc,
+)
 
 from blender_sdf_recon.core import spaces
 from blender_sdf_recon.core.data import collection
@@ -130,8 +138,11 @@ def train_ae(coll, path: Path, results: dict, key: str):
     return space
 
 
-def train_deepsdf(coll, path: Path, results: dict, key: str):
-    if path.is_file():
+def train_deepsdf(coll, path: Path, results: dict, key: str, shared: bool = False):
+    """The family's DeepSDF space of the fast preset: the one at ``path`` when this run made
+    it (its results say so) or it is another bench's that the package as it is now trained
+    (``shared``), else trained afresh at ``path``."""
+    if path.is_file() and (key in results or shared):
         results.setdefault(key, {"reused": str(path)})
         return spaces.load(path)[1]
     t0 = time.perf_counter()
@@ -158,18 +169,15 @@ def main() -> None:
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results = load_resumable(results_path)  # {} when other code made it: all afresh
 
     def save():
         # another process may run the other family: merge this one's families under a lock
         with open(out / "results.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            merged = (json.loads(results_path.read_text()) if results_path.is_file()
-                      else {})
+            merged = load_resumable(results_path)
             merged.update({f: results[f] for f in ns.families if f in results})
-            tmp = results_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(merged, indent=1, default=float))
-            tmp.replace(results_path)
+            save_resumable(results_path, merged)
             results.update(merged)
 
     im_model, sdf_model = spaces.get("imnet"), spaces.get("deepsdf")
@@ -181,9 +189,13 @@ def main() -> None:
         if "voxel_pieces" not in fam:
             fam["voxel_pieces"] = voxel_pieces(coll, list(coll.train) + list(coll.test))
             save()
-        dsdf_path = (ROOT / "out" / "bench" / "space" / "sofa_fast.safetensors"
-                     if family == "sofa" else out / f"{family}_deepsdf.safetensors")
-        dsdf = train_deepsdf(coll, dsdf_path, fam, "deepsdf_training")
+        # the sofas' space is the space bench's (the same collection) where this package
+        # trained it; else one of our own
+        shared = ROOT / "out" / "bench" / "space" / "sofa_fast.safetensors"
+        reuse = family == "sofa" and shared.is_file() and same_package(
+            shared.parent / "results.json")
+        dsdf = train_deepsdf(coll, shared if reuse else out / f"{family}_deepsdf.safetensors",
+                             fam, "deepsdf_training", shared=reuse)
         save()
         test = list(coll.test)[: 4 if ns.quick else None]
         recon = fam.setdefault("reconstruction", {})

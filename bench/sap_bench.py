@@ -27,7 +27,7 @@ import time
 from dataclasses import asdict
 
 import numpy as np
-from common import ROOT, machine, table, update_doc
+from common import CODE_AT_START, ROOT, machine, table, update_doc
 
 from blender_sdf_recon import core
 from blender_sdf_recon.core.data import families, shapes
@@ -79,8 +79,10 @@ def settings_for(method: str, resolution: int, sap_overrides: dict):
 def run_one(name: str, method: str, points: np.ndarray, gt, resolution: int, sap: dict,
             fresh: bool) -> dict:
     s = settings_for(method, resolution, sap)
-    # the key holds every setting of the method in effect, so a changed default is a new run
-    config = {"shape": name, "method": method, "points": len(points), "resolution": resolution,
+    # the key holds every setting of the method in effect, so a changed default is a new run,
+    # and the code's hash (the package and this script), so is a change to the code
+    config = {"code": CODE_AT_START, "shape": name, "method": method, "points": len(points),
+              "resolution": resolution,
               "noise": NOISE, "normals": s.normals,
               "settings": {k: v for k, v in asdict(s.group(method)).items()
                            if k not in ("threads", "device")}}

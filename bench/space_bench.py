@@ -19,7 +19,6 @@ docs/benchmarks.md (section ``spaces``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, bench_collection, table, update_doc  # noqa: E402
+from common import ROOT, bench_collection, load_resumable, save_resumable, table, update_doc  # noqa: E402
 
 from blender_sdf_recon import core  # noqa: E402
 from blender_sdf_recon.core import spaces  # noqa: E402
@@ -94,7 +93,7 @@ def main() -> None:
     coll = bench_collection(coll_dir, count=ns.count)  # with the validation split
     print(f"collection: {time.perf_counter() - t0:.1f} s", flush=True)
     results_path = out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    results = load_resumable(results_path)  # {} when other code made it: all afresh
 
     space_path = out / "sofa_fast.safetensors"
     if ns.retrain or not space_path.exists() or "training" not in results:
@@ -111,7 +110,7 @@ def main() -> None:
         results["training"] = {"shapes": len(coll.train), "samples_seconds": t_samples,
                                "train_seconds": t_train, "epochs": settings.epochs,
                                "final_loss": space.history.get("epoch_loss", [None])[-1]}
-        results_path.write_text(json.dumps(results, indent=1))
+        save_resumable(results_path, results)
     print("training:", results["training"], flush=True)
 
     test = list(coll.test)[: 4 if ns.quick else None]
@@ -139,7 +138,7 @@ def main() -> None:
                 except core.SDFReconError as exc:
                     row = {"error": str(exc)}
                 runs[key] = row
-                results_path.write_text(json.dumps(results, indent=1))
+                save_resumable(results_path, results)
                 print(key, {k: v for k, v in row.items() if k != "code"}, flush=True)
     results["partial_removed"] = float(np.mean(removed))
 
@@ -159,7 +158,7 @@ def main() -> None:
                           "dropped": dropped, "largest_dropped_share":
                           float(areas[-2]) if len(areas) > 1 else 0.0})
         results["interpolation"] = {"from": test[0], "to": test[1], "steps": steps}
-        results_path.write_text(json.dumps(results, indent=1))
+        save_resumable(results_path, results)
 
     # how far the fit residual says a cloud is from the space: unseen sofas above, other
     # shapes here (the Prior method's warning threshold sits between them)
@@ -175,7 +174,7 @@ def main() -> None:
             _, info = model.fit(space, (p - centre) / scale, n, iterations=400)
             far[shape] = info["residual"]
         results["far_clouds"] = far
-        results_path.write_text(json.dumps(results, indent=1))
+        save_resumable(results_path, results)
 
     # the reference preset: a short run proves it trains and saves; its cost is extrapolated
     if "reference" not in results:
@@ -194,7 +193,7 @@ def main() -> None:
                                 "estimated_epoch_64_shapes_s": 8 * per_step8,
                                 "estimated_2000_epochs_h": 8 * per_step8 * 2000 / 3600,
                                 "saved": str(path)}
-        results_path.write_text(json.dumps(results, indent=1))
+        save_resumable(results_path, results)
     report(results, test, ns)
 
 
