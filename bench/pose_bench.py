@@ -14,19 +14,19 @@ their own frame: Chamfer-L1 as a percentage of the shape's bounding-box diagonal
 samples), so the two are comparable.
 
 - **Validation**: the pose prior weight (``prior.pose_prior``: how much the code's mean square
-  counts when choosing among the refined poses) is chosen on the validation shapes' posed
+  counts in the pose fit's objective, beside the residual) is chosen on the validation shapes' posed
   partial clouds, both families: the weight with the lowest mean Chamfer-L1. The bench says
   whether the package's default is the one chosen; the test rows use the chosen weight.
 - **Test**: mean and worst (per shape: posed / aligned) of the Chamfer-L1 ratio, the yaw and
   scale errors of the pose, and the seconds per cloud of both.
 
-Results are cached in out/bench/pose/results.json (rerun the same command to resume).
+Results are cached in out/bench/pose/results.json (rerun the same command to resume; results
+of other code are not reused, and the spaces are then trained again).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, machine, table, update_doc, write_record  # noqa: E402
+from common import ROOT, load_resumable, machine, save_resumable, table, update_doc, write_record  # noqa: E402
 
 from blender_sdf_recon import core  # noqa: E402
 from blender_sdf_recon.core import spaces  # noqa: E402
@@ -49,7 +49,7 @@ from blender_sdf_recon.core.spaces.deepsdf import model as autodecoder  # noqa: 
 
 FAMILIES = ("sofa", "chair")
 INPUTS = ("partial", "sparse")
-WEIGHTS = (0.0, 0.03, 0.1, 0.3)
+WEIGHTS = (0.0, 0.1, 0.3, 1.0)
 RESOLUTION = 96
 CUT = 0.4
 
@@ -147,10 +147,10 @@ def main() -> None:
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "results.json"
-    results = json.loads(path.read_text()) if path.exists() else {}
+    results = load_resumable(path)
 
     def save():
-        path.write_text(json.dumps(results, indent=1))
+        save_resumable(path, results)
 
     trained = {fam: train(fam, out, results, save) for fam in FAMILIES}
 

@@ -54,11 +54,11 @@ class PriorSettings:
     starts: int = spec(8, "Starting turns about the up axis of the pose fit (each at three "
                        "scales); the fit with the lowest residual is refined", min=1, max=64,
                        label="Starting Turns", advanced=True, cli="--pose-starts")
-    pose_prior: float = spec(POSE_PRIOR, "Among the poses refined, the one with the lowest "
-                             "residual plus this weight times the code's mean square is kept "
-                             "(a wrong turn of a partial scan fits about as closely with a less "
-                             "likely code; DeepSDF spaces)", min=0.0, max=100.0, label="Pose Prior",
-                             advanced=True, cli="--pose-prior")
+    pose_prior: float = spec(POSE_PRIOR, "How much the code's likelihood counts in the pose "
+                             "fit, beside how closely the surface meets the points: a wrong "
+                             "turn or scale of a partial scan fits about as closely with a less "
+                             "likely code (DeepSDF spaces)", min=0.0, max=100.0,
+                             label="Pose Prior", advanced=True, cli="--pose-prior")
     min_piece: float = spec(0.005, "Drop closed pieces of the mesh smaller than this fraction "
                             "of its surface area: specks (a few voxels) where the learned field "
                             "grazes zero, which no shape of a collection has; 0 keeps every "

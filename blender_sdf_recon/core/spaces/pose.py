@@ -34,8 +34,9 @@ UP_AXES = {"+Z": (0.0, 0.0, 1.0), "-Z": (0.0, 0.0, -1.0), "+Y": (0.0, 1.0, 0.0),
 START_SCALES = (1.0, 0.8, 0.65)
 #: the scale a fit may reach, relative to the fit frame
 SCALE_RANGE = (0.4, 1.5)
-#: the weight of the code's mean square when choosing among refined poses (the Prior's
-#: pose_prior; chosen by bench/pose_bench.py on validation sofas and chairs)
+#: the weight of the code's mean square in the pose fit's objective: the search, the
+#: refinement and the choice among refined poses (the Prior's pose_prior; chosen by
+#: bench/pose_bench.py on validation sofas and chairs)
 POSE_PRIOR = 0.3
 
 

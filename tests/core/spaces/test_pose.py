@@ -93,10 +93,28 @@ def test_a_moved_turned_scaled_cloud_gives_back_its_pose(space):
     assert abs(((pose.yaw - yaw) + math.pi) % (2 * math.pi) - math.pi) < math.radians(5)
     assert pose.factor == pytest.approx(1.0 / scale, rel=0.05)
     assert info["residual"] < 0.01 and len(info["starts"]) == 24
-    # the best few starts of the search were refined, and the fit is one of them
-    best_start = int(np.argmin([t["residual"] for t in info["starts"]]))
+    # the best few starts of the search (by residual and code prior) were refined, and the
+    # fit is the one of them that scored lowest after
     refined = [r["start"] for r in info["refined"]]
-    assert best_start in refined and info["chosen"] in refined
+    assert len(set(refined)) == A.POSE_REFINE and info["chosen"] in refined
+    assert info["chosen"] == min(info["refined"], key=lambda r: r["score"])["start"]
+
+
+def test_points_outside_the_space_s_sphere_count_as_that_far_from_every_shape(space):
+    """Every shape of a collection lies in the sphere of radius UNIT_RADIUS; outside it the
+    decoder was never trained (its targets are clamped at 0.1), so a start that puts the cloud
+    there is judged by its distance from the sphere at least: a partial cloud blown up past its
+    shape's size cannot fit the field's outskirts."""
+    from blender_sdf_recon.core.data.families import UNIT_RADIUS
+
+    f = normalised(shape(1))[0]
+    u, n = shapes.sample(f, 600, seed=2, bound=1.0)
+    base = P.Pose(np.array([-4.0, 0.0, 0.0]), 1.0)  # the cloud 4 units out along +x
+    _, pose, info = A.fit_pose(space, u, n, base, iterations=1, yaws=1, scales=(1.0,),
+                               search_iterations=1, refine=1, seed=0)
+    outside = np.maximum(np.linalg.norm(base.to_space(u), axis=1) - UNIT_RADIUS, 0.0).mean()
+    assert outside > 2.5
+    assert info["starts"][0]["residual"] >= 0.98 * outside, (info["starts"], outside)
 
 
 @pytest.mark.slow  # two whole reconstructions: the full tier

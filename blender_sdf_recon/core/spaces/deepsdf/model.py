@@ -911,19 +911,25 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
     scale of ``u = scale * R_yaw @ A @ (x - centre) / radius + shift`` optimised together, so
     ``f(z, u(p)) = 0`` at the local ``points`` (and ``f(z, u(p) + e R n) = e`` with normals).
 
+    One objective throughout: the mean |f| at the points (and the normals' offsets), plus how
+    far points lie outside the sphere of radius UNIT_RADIUS that every collection's shape is
+    normalised into (a lower bound of their distance to any shape of the space), both divided
+    by the scale (the error in the cloud's own size), plus ``code_weight`` (default
+    pose.POSE_PRIOR) x the code's mean square (its prior: a wrong turn or scale of a partial
+    cloud fits about as closely, with a less likely code).
+
     Every start (``yaws`` turns times ``scales``, default pose.START_SCALES) runs
     ``search_iterations`` in one batch (each start its own code and pose; Adam keeps them
-    independent); the ``refine`` starts with the lowest mean |f| at up to 2,048 of the points
-    (divided by the scale: the error in the cloud's own size) go on together for
-    POSE_REFINE_SHARE of ``iterations``; the one with the lowest residual + ``code_weight``
-    (default pose.POSE_PRIOR) x the code's mean square (its prior: a wrong turn of a partial
-    cloud fits about as closely, with a less likely code) runs the rest alone (the rate x0.1 at
-    half, as :func:`fit_code`). The scale stays within pose.SCALE_RANGE of the fit frame's.
+    independent); the ``refine`` starts whose residual (at up to 2,048 of the points, no
+    offsets) plus the code prior is lowest go on together for POSE_REFINE_SHARE of
+    ``iterations``; the lowest of them by the same measure runs the rest alone (the rate x0.1
+    at half, as :func:`fit_code`). The scale stays within pose.SCALE_RANGE of the fit frame's.
     Without normals only the turn is fitted (the fit frame's centre and scale kept).
 
     Returns ``(code, pose, info)``; ``info`` as :func:`fit_code`'s, with ``starts`` (each
     start's yaw, scale and residual at the end of the search), ``refined`` (those that went on,
     with their residual, code mean square and score) and ``chosen``."""
+    from ...data.families import UNIT_RADIUS
     from .. import pose as P
 
     torch = load_torch()
@@ -981,8 +987,14 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
         pred = decoder(rows.reshape(-1, rows.shape[-1])).reshape(x.shape[:2])
         # the error in the cloud's own size (space units / scale): measured in the space's
         # units a shrunken cloud would fit better, anywhere near a surface
-        return torch.abs(pred - target).mean(dim=1) / torch.exp(log_s) \
-            + ds.code_reg * (z * z).sum(dim=1)
+        # and a point outside the sphere every shape of the collections lies in is at least
+        # that far from any of them, whatever the decoder says there (it never saw it): a
+        # partial cloud blown up past its shape's size fits the field's outskirts otherwise
+        outside = torch.relu(u.norm(dim=-1) - UNIT_RADIUS).mean(dim=1)
+        # the code's prior as in the choice between poses: without it the refinement drifts to
+        # unlikely codes that fit a wrong scale about as closely
+        return (torch.abs(pred - target).mean(dim=1) + outside) / torch.exp(log_s) \
+            + ds.code_reg * (z * z).sum(dim=1) + code_weight * (z * z).mean(dim=1)
 
     def run(z, yaw, log_s, shift, steps, phase_lr, loop, label, m, decay=None) -> float:
         opt = torch.optim.Adam([{"params": [z], "lr": phase_lr},
@@ -1034,16 +1046,18 @@ def fit_pose(space: Space, points, normals=None, base=None, iterations: int = 40
                 u, _ = transform(yaw, log_s, shift, p_t[judge])
                 rows = torch.cat([z[:, None, :].expand(-1, u.shape[1], -1), u], dim=-1)
                 res = decoder(rows.reshape(-1, rows.shape[-1])).reshape(u.shape[:2])
+                outside = torch.relu(u.norm(dim=-1) - UNIT_RADIUS).mean(dim=1)
                 # in the cloud's own size, as the loss
-                return (res.abs().mean(1) / torch.exp(log_s)).cpu().numpy()
+                return ((res.abs().mean(1) + outside) / torch.exp(log_s)).cpu().numpy()
 
         res = residuals(z, yaw, log_s, shift)
+        rank = res + code_weight * (z.detach() ** 2).mean(dim=1).cpu().numpy()
         tried = [{"yaw_degrees": math.degrees(g[0]), "scale": g[1], "residual": float(r)}
                  for g, r in zip(grid, res, strict=True)]
         # the best few go on together for a while (a partial cloud's search does not always
         # rank the right turn first), then the one whose residual and code prior are lowest
         # alone for the rest
-        keep = torch.from_numpy(np.argsort(res)[:max(1, min(refine, len(res)))]).to(device)
+        keep = torch.from_numpy(np.argsort(rank)[:max(1, min(refine, len(res)))]).to(device)
         z, yaw, log_s, shift = (t.detach()[keep].clone().requires_grad_(True)
                                 for t in (z, yaw, log_s, shift))
         together = int(round(int(iterations) * POSE_REFINE_SHARE)) if len(keep) > 1 else 0
