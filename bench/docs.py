@@ -325,13 +325,19 @@ def status_block() -> str:
     code its record was made, or that it has none (a section written before records existed,
     by code older than the validation splits and the code hashes: its numbers stand as
     measured then, and ``--run`` redoes it)."""
-    rows = ["| job | command | record |", "|---|---|---|"]
+    rows = ["| job | command | record: made, by code, and whether that is the code now |",
+            "|---|---|---|"]
     for job in JOBS:
         names = job.records or (job.name,)
         found = [load_record(n) for n in names]
         if all(r is not None for r in found):
             when = ", ".join(sorted({f"{r.get('measured')} (code {r.get('code')})"
                                      for r in found}))
+            state = status(job)
+            code = re.fullmatch(r"stale: code \S+ \(now (\S+)\)", state)
+            when += (": current" if state == "current" else
+                     f": **stale**, the code is now {code.group(1)}" if code else
+                     f": **stale**, {state.removeprefix('stale: ')}")
         else:
             when = "none: written before records existed, not regenerated since"
         rows.append(f"| {job.name} | `{' '.join(job.command)}` | {when} |")
@@ -339,7 +345,13 @@ def status_block() -> str:
 
 
 def check(docs=DOCS) -> list[str]:
-    return [p for doc in docs for p in problems_in(doc, (ROOT / doc).read_text())]
+    found = [p for doc in docs for p in problems_in(doc, (ROOT / doc).read_text())]
+    for doc in docs:
+        match = STATUS.search((ROOT / doc).read_text())
+        if match and match.group(0) != status_block():
+            found.append(f"{doc}: the status table does not say what the records and the code "
+                         "say now (which records are current): bench/docs.py --write")
+    return found
 
 
 def write(docs=DOCS) -> list[str]:

@@ -88,3 +88,24 @@ def test_changes_name_every_cell_that_moved():
     assert D.changed_cells(new, new) == []
     text = "x\n\n| a | b |\n|---|:---:|\n| 1 | 2 |\n| 3 | 4 |\n\nafter\n"
     assert D.markdown_tables(text) == [{"headers": ["a", "b"], "rows": [["1", "2"], ["3", "4"]]}]
+
+
+def test_the_status_table_says_which_records_the_code_now_made(tmp_path, monkeypatch):
+    """docs/benchmarks.md's status table names, for each record, whether the code as it is made
+    it: a record of other code reads 'stale', and a table that still calls it current (or the
+    other way round) fails the check until bench/docs.py --write."""
+    monkeypatch.setattr(D, "RESULTS", tmp_path)
+    monkeypatch.setattr(D, "JOBS", [D.Job("tangent", ["bench/tangent.py"], ("tangent",))])
+    record = {"section": "tangent", "measured": "2026-12-25",
+              "command": ["python", "bench/tangent.py"], "tables": []}
+    (tmp_path / "tangent.json").write_text(json.dumps(record | {"code": "0123456789abcdef"}))
+    stale = D.status_block()
+    assert "**stale**, the code is now" in stale and ": current" not in stale
+    (tmp_path / "tangent.json").write_text(json.dumps(record | {"code": D.job_code(D.JOBS[0])}))
+    current = D.status_block()
+    assert current.endswith(": current |\n<!-- /status -->")
+    doc = tmp_path / "b.md"  # absolute: ROOT / doc is doc
+    doc.write_text("# x\n\n" + stale + "\n")
+    assert any("status table" in p for p in D.check([str(doc)]))
+    doc.write_text("# x\n\n" + current + "\n")
+    assert D.check([str(doc)]) == []
