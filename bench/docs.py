@@ -345,12 +345,16 @@ def status_block() -> str:
 
 
 def check(docs=DOCS) -> list[str]:
-    found = [p for doc in docs for p in problems_in(doc, (ROOT / doc).read_text())]
+    found, table = [], None
     for doc in docs:
-        match = STATUS.search((ROOT / doc).read_text())
-        if match and match.group(0) != status_block():
-            found.append(f"{doc}: the status table does not say what the records and the code "
-                         "say now (which records are current): bench/docs.py --write")
+        text = (ROOT / doc).read_text()
+        found += problems_in(doc, text)
+        match = STATUS.search(text)
+        if match:
+            table = status_block() if table is None else table  # hashes every job's code
+            if match.group(0) != table:
+                found.append(f"{doc}: the status table does not say what the records and the "
+                             "code say now (which records are current): bench/docs.py --write")
     return found
 
 
